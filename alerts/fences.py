@@ -1,0 +1,696 @@
+"""Geofences: file parsing and validation, and the geometry of the per-update checks.
+
+In: a GeoJSON FeatureCollection or the ``geoFence`` section of a QGroundControl ``.plan``
+file (the format is chosen by content, not by file name). Out: ``Fence`` records (frozen,
+geodetic), and, once per vehicle, a ``Scene``: the fences projected on that vehicle's
+``LocalFrame`` as flat numpy arrays, whose ``clearance(points)`` is the signed distance of
+each point to the *violating* set of each fence (positive = compliant).
+
+File formats
+------------
+GeoJSON: ``Polygon`` and ``MultiPolygon`` features (rings of ``[lon, lat]``, holes
+allowed; a closing vertex equal to the first is optional) and ``Point`` features with a
+``radius_m`` property (circles). Properties: ``name`` (default ``"<type> <index>"``),
+``type`` = ``inclusion`` | ``exclusion`` (synonyms ``keep_in`` / ``keep_out``, also with
+a hyphen), optional ``floor_m`` / ``ceiling_m`` with an explicit ``frame`` = ``amsl`` |
+``home`` (required as soon as one altitude is given). QGroundControl: ``geoFence``
+version 2, ``polygons`` (``inclusion`` bool, ``polygon`` of ``[lat, lon]``) and ``circles``
+(``inclusion`` bool, ``circle`` = ``{center: [lat, lon], radius}``); these have no name
+in QGC, so they are named ``"polygon <i>"`` / ``"circle <i>"`` unless the item carries a
+``name`` key.
+
+Every problem is one ``FenceError`` line naming the file, the feature (index and name) and
+what is wrong: fewer than three distinct vertices, a self-intersecting ring (or an
+invalid polygon: a hole outside its shell, overlapping parts), latitude or longitude out
+of range, floor at or above ceiling, unknown type, a circle without a positive radius,
+duplicate names.
+
+Geometry
+--------
+The checks run on the vehicle's local tangent plane (``monitor.geo.LocalFrame``, which
+wraps longitude differences, so polygons across the antimeridian are continuous there).
+A fence is a horizontal region A (polygon with holes / several parts, or a disc) extruded
+between ``floor`` and ``ceiling`` (±∞ when absent). Its signed distance is the exact
+extrusion formula ``sd = |(max(qh,0), max(qv,0))| + min(max(qh,qv), 0)`` with ``qh`` the
+signed horizontal distance to A (crossing-number parity over all edges of all rings, so
+either winding order works, and the distance to the nearest edge) and ``qv`` the signed
+distance to the altitude band. The clearance is ``sd`` for an exclusion fence and ``-sd``
+for an inclusion fence: in both cases the distance to the region the vehicle must not
+enter, positive while compliant.
+
+**On the edge is a breach** for both kinds: a position is violating when its clearance is
+``<= EDGE_TOLERANCE_M``. The fence line is the limit the operator drew; the conservative
+reading for a keep-in (the inclusion polygon is open) and for a keep-out (the exclusion
+polygon is closed) is the same: touching it is reaching it.
+
+Global altitude limits (``GeofenceConfig.min_alt_m`` / ``max_alt_m``, AMSL) are two more
+columns of the scene, named ``"min altitude"`` and ``"max altitude"``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from shapely.geometry import LinearRing, MultiPolygon, Point, Polygon
+from shapely.validation import explain_validity
+
+from monitor.errors import FenceError
+from monitor.geo import LocalFrame
+
+NAN = float("nan")
+
+#: A point closer than this to a fence's boundary counts as on it (and on it is a breach).
+EDGE_TOLERANCE_M = 1e-6
+
+KINDS = ("inclusion", "exclusion")
+_KIND_SYNONYMS = {
+    "inclusion": "inclusion", "keep_in": "inclusion", "keep-in": "inclusion",
+    "exclusion": "exclusion", "keep_out": "exclusion", "keep-out": "exclusion",
+}
+FRAMES = ("amsl", "home")
+
+#: FENCE_STATUS.breach_type values (MAVLink FENCE_BREACH).
+BREACH_NONE, BREACH_MINALT, BREACH_MAXALT, BREACH_BOUNDARY = 0, 1, 2, 3
+
+LatLon = tuple[float, float]
+Ring = tuple[LatLon, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Fence:
+    """One geofence, geodetic. ``kind`` inclusion (keep-in) | exclusion (keep-out).
+
+    A polygon fence has ``polygons_deg``: parts → rings (exterior first, then holes) →
+    ``(lat_deg, lon_deg)`` vertices, not closed. A circle fence has ``centre_deg``
+    ``(lat_deg, lon_deg)`` and ``radius_m``. ``floor_m`` / ``ceiling_m`` are NaN when
+    absent, AMSL metres (``frame="amsl"``) or metres above home (``frame="home"``: the
+    AMSL altitude of the vehicle's first fix). ``source`` says where it was read.
+    """
+
+    name: str
+    kind: str
+    shape: str
+    polygons_deg: tuple[tuple[Ring, ...], ...] = ()
+    centre_deg: LatLon = (NAN, NAN)
+    radius_m: float = NAN
+    floor_m: float = NAN
+    ceiling_m: float = NAN
+    frame: str = "amsl"
+    source: str = ""
+
+    def __post_init__(self):
+        where = self.source or f"fence {self.name!r}"
+        if self.kind not in KINDS:
+            raise FenceError(f"{where}: kind must be inclusion or exclusion, got {self.kind!r}")
+        if self.frame not in FRAMES:
+            raise FenceError(f"{where}: frame must be amsl or home, got {self.frame!r}")
+        if self.shape == "circle":
+            if not (math.isfinite(self.radius_m) and self.radius_m > 0):
+                raise FenceError(f"{where}: circle without a positive radius")
+        elif self.shape == "polygon":
+            if not self.polygons_deg or any(len(r) < 3 for p in self.polygons_deg for r in p):
+                raise FenceError(f"{where}: polygon with fewer than three vertices")
+        else:
+            raise FenceError(f"{where}: shape must be polygon or circle, got {self.shape!r}")
+        if self.floor_m >= self.ceiling_m:
+            raise FenceError(f"{where}: floor_m {self.floor_m:g} is not below ceiling_m {self.ceiling_m:g}")
+
+    @property
+    def vertices_deg(self) -> Ring:
+        """The exterior ring of the first part (``()`` for a circle)."""
+        return self.polygons_deg[0][0] if self.polygons_deg else ()
+
+    def floor_up_m(self, frame: LocalFrame) -> float:
+        """The floor as the ``up`` coordinate of ``frame`` (−∞ when absent)."""
+        return _to_up(self.floor_m, self.frame, frame, -math.inf)
+
+    def ceiling_up_m(self, frame: LocalFrame) -> float:
+        """The ceiling as the ``up`` coordinate of ``frame`` (+∞ when absent)."""
+        return _to_up(self.ceiling_m, self.frame, frame, math.inf)
+
+    def to_shapely(self, frame: LocalFrame, circle_segments: int = 64):
+        """The horizontal region on ``frame`` (east, north metres) as a shapely geometry."""
+        if self.shape == "circle":
+            e, n, _ = frame.to_enu(self.centre_deg[0], self.centre_deg[1], 0.0)
+            return Point(float(e), float(n)).buffer(self.radius_m, quad_segs=circle_segments // 4)
+        parts = []
+        for rings in self.polygons_deg:
+            xy = [_ring_enu(r, frame) for r in rings]
+            parts.append(Polygon(xy[0], xy[1:]))
+        return parts[0] if len(parts) == 1 else MultiPolygon(parts)
+
+
+def circle_fence(name: str, kind: str, lat_deg: float, lon_deg: float, radius_m: float,
+                 floor_m: float = NAN, ceiling_m: float = NAN, frame: str = "amsl") -> Fence:
+    """A circular fence built in code (evaluation, tests)."""
+    return Fence(name=name, kind=kind, shape="circle", centre_deg=(float(lat_deg), float(lon_deg)),
+                 radius_m=float(radius_m), floor_m=floor_m, ceiling_m=ceiling_m, frame=frame,
+                 source=f"fence {name!r}")
+
+
+def polygon_fence(name: str, kind: str, vertices_deg, floor_m: float = NAN,
+                  ceiling_m: float = NAN, frame: str = "amsl") -> Fence:
+    """A one-ring polygon fence built in code from ``(lat_deg, lon_deg)`` vertices."""
+    ring = tuple((float(a), float(b)) for a, b in vertices_deg)
+    return Fence(name=name, kind=kind, shape="polygon", polygons_deg=((ring,),),
+                 floor_m=floor_m, ceiling_m=ceiling_m, frame=frame, source=f"fence {name!r}")
+
+
+def _to_up(value_m: float, fence_frame: str, frame: LocalFrame, absent: float) -> float:
+    if not math.isfinite(value_m):
+        return absent
+    return value_m if fence_frame == "home" else value_m - frame.alt0_m
+
+
+def _ring_enu(ring: Ring, frame: LocalFrame) -> np.ndarray:
+    lat = np.array([v[0] for v in ring])
+    lon = np.array([v[1] for v in ring])
+    e, n, _ = frame.to_enu(lat, lon, 0.0)
+    return np.stack([e, n], axis=1)
+
+
+# --------------------------------------------------------------------------- parsing
+
+
+def load_fences(path: str) -> list[Fence]:
+    """The fences of a GeoJSON FeatureCollection or a QGroundControl ``.plan`` file.
+
+    Raises ``FenceError`` (one line: file, feature, problem) for anything that does not
+    validate; an empty collection is valid and gives ``[]``.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise FenceError(f"{path}: cannot read: {e}") from e
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise FenceError(f"{path}: not JSON: {e.msg} at line {e.lineno} column {e.colno}") from e
+    return parse_fences(data, str(path))
+
+
+def parse_fences(data: Any, where: str = "<fences>") -> list[Fence]:
+    """The fences of an already decoded GeoJSON or ``.plan`` document (see ``load_fences``)."""
+    if isinstance(data, dict) and data.get("type") in ("FeatureCollection", "Feature"):
+        fences = _parse_geojson(data, where)
+    elif isinstance(data, dict) and ("geoFence" in data or data.get("fileType") == "Plan"):
+        fences = _parse_plan(data, where)
+    else:
+        raise FenceError(f"{where}: neither a GeoJSON FeatureCollection nor a QGroundControl .plan")
+    seen: dict[str, str] = {}
+    for f in fences:
+        if f.name in seen:
+            raise FenceError(f"{f.source}: duplicate name {f.name!r} (also {seen[f.name].split(': ', 1)[1]})")
+        seen[f.name] = f.source
+    return fences
+
+
+def _parse_geojson(data: dict, where: str) -> list[Fence]:
+    if data["type"] == "Feature":
+        features = [data]
+    else:
+        features = data.get("features")
+        if not isinstance(features, list):
+            raise FenceError(f"{where}: FeatureCollection without a 'features' list")
+    return [_parse_feature(feat, i, where) for i, feat in enumerate(features)]
+
+
+def _parse_feature(feat: Any, index: int, where: str) -> Fence:
+    at = f"{where}: feature {index}"
+    if not isinstance(feat, dict):
+        raise FenceError(f"{at}: not a GeoJSON Feature object")
+    props = feat.get("properties") or {}
+    if not isinstance(props, dict):
+        raise FenceError(f"{at}: properties is not an object")
+    name = props.get("name")
+    if name is not None:
+        if not isinstance(name, str) or not name.strip():
+            raise FenceError(f"{at}: name must be a non-empty string, got {name!r}")
+        name = name.strip()
+        at = f"{at} ({name!r})"
+    raw_kind = props.get("type")
+    if raw_kind is None:
+        raise FenceError(f"{at}: missing type (expected inclusion, exclusion, keep_in or keep_out)")
+    kind = _KIND_SYNONYMS.get(str(raw_kind).strip().lower()) if isinstance(raw_kind, str) else None
+    if kind is None:
+        raise FenceError(f"{at}: unknown type {raw_kind!r} (expected inclusion, exclusion, keep_in or keep_out)")
+    if name is None:
+        name = f"{kind} {index}"
+    floor_m, ceiling_m, frame = _altitudes(props, at)
+    geom = feat.get("geometry")
+    if not isinstance(geom, dict) or "type" not in geom:
+        raise FenceError(f"{at}: no geometry")
+    gtype = geom["type"]
+    coords = geom.get("coordinates")
+    common = dict(name=name, kind=kind, floor_m=floor_m, ceiling_m=ceiling_m, frame=frame, source=at)
+    if gtype == "Point":
+        lat, lon = _lonlat(coords, at, "the point")
+        radius = props.get("radius_m", props.get("radius"))
+        if not _is_number(radius) or not math.isfinite(radius) or radius <= 0:
+            raise FenceError(f"{at}: circle (Point) without a positive radius_m (got {radius!r})")
+        return Fence(shape="circle", centre_deg=(lat, lon), radius_m=float(radius), **common)
+    if gtype == "Polygon":
+        polys = [coords]
+    elif gtype == "MultiPolygon":
+        if not isinstance(coords, list) or not coords:
+            raise FenceError(f"{at}: MultiPolygon without polygons")
+        polys = coords
+    else:
+        raise FenceError(f"{at}: unsupported geometry {gtype!r} (expected Polygon, MultiPolygon or Point)")
+    parts = []
+    for k, poly in enumerate(polys):
+        label = "polygon" if gtype == "Polygon" else f"part {k}"
+        if not isinstance(poly, list) or not poly:
+            raise FenceError(f"{at}: {label} has no rings")
+        rings = tuple(_ring([_lonlat(v, at, f"{label} ring {j} vertex {m}") for m, v in _items(ring, at, label)],
+                            at, f"{label} ring {j}")
+                      for j, ring in enumerate(poly))
+        parts.append(rings)
+    parts_t = tuple(parts)
+    _check_polygons(parts_t, at)
+    return Fence(shape="polygon", polygons_deg=parts_t, **common)
+
+
+def _items(ring: Any, at: str, label: str):
+    if not isinstance(ring, list):
+        raise FenceError(f"{at}: {label}: a ring is not a list of vertices")
+    return enumerate(ring)
+
+
+def _lonlat(v: Any, at: str, what: str) -> LatLon:
+    """(lat, lon) of a GeoJSON position ``[lon, lat, (alt)]``."""
+    if not isinstance(v, (list, tuple)) or len(v) < 2 or not all(_is_number(x) for x in v[:2]):
+        raise FenceError(f"{at}: {what} is not a [lon, lat] position: {v!r}")
+    return _checked_latlon(float(v[1]), float(v[0]), at, what)
+
+
+def _latlon(v: Any, at: str, what: str) -> LatLon:
+    """(lat, lon) of a QGroundControl vertex ``[lat, lon]``."""
+    if not isinstance(v, (list, tuple)) or len(v) < 2 or not all(_is_number(x) for x in v[:2]):
+        raise FenceError(f"{at}: {what} is not a [lat, lon] pair: {v!r}")
+    return _checked_latlon(float(v[0]), float(v[1]), at, what)
+
+
+def _checked_latlon(lat: float, lon: float, at: str, what: str) -> LatLon:
+    if not (math.isfinite(lat) and -90.0 <= lat <= 90.0):
+        raise FenceError(f"{at}: {what}: latitude {lat:g} out of range [-90, 90]")
+    if not (math.isfinite(lon) and -180.0 <= lon <= 180.0):
+        raise FenceError(f"{at}: {what}: longitude {lon:g} out of range [-180, 180]")
+    return lat, lon
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _ring(vertices: list[LatLon], at: str, label: str) -> Ring:
+    """Drop the closing vertex and repeated vertices; at least three must remain."""
+    out: list[LatLon] = []
+    for v in vertices:
+        if not out or v != out[-1]:
+            out.append(v)
+    if len(out) > 1 and out[0] == out[-1]:
+        out.pop()
+    if len(out) < 3:
+        raise FenceError(f"{at}: {label} has {len(out)} distinct vertices (at least 3 needed)")
+    return tuple(out)
+
+
+def _check_polygons(parts: tuple[tuple[Ring, ...], ...], at: str) -> None:
+    """Rings simple and with area, holes inside shells, parts disjoint: on a local plane."""
+    lat0, lon0 = parts[0][0][0]
+    frame = LocalFrame(lat0, lon0, 0.0)
+    shapes = []
+    for k, rings in enumerate(parts):
+        label = "polygon" if len(parts) == 1 else f"part {k}"
+        xy = []
+        for j, ring in enumerate(rings):
+            pts = _ring_enu(ring, frame)
+            lr = LinearRing(pts)
+            if not lr.is_simple:
+                raise FenceError(f"{at}: {label} ring {j} intersects itself")
+            if Polygon(lr).area <= 1e-6:
+                raise FenceError(f"{at}: {label} ring {j} has no area (collinear vertices)")
+            xy.append(pts)
+        poly = Polygon(xy[0], xy[1:])
+        if not poly.is_valid:
+            raise FenceError(f"{at}: {label} is not a valid polygon: {explain_validity(poly)}")
+        shapes.append(poly)
+    if len(shapes) > 1:
+        mp = MultiPolygon(shapes)
+        if not mp.is_valid:
+            raise FenceError(f"{at}: parts overlap or touch: {explain_validity(mp)}")
+
+
+def _altitudes(props: dict, at: str) -> tuple[float, float, str]:
+    values = []
+    for key in ("floor_m", "ceiling_m"):
+        v = props.get(key)
+        if v is None:
+            values.append(NAN)
+        elif not _is_number(v) or not math.isfinite(v):
+            raise FenceError(f"{at}: {key} must be a number of metres, got {v!r}")
+        else:
+            values.append(float(v))
+    floor_m, ceiling_m = values
+    raw_frame = props.get("frame")
+    if raw_frame is None:
+        if math.isfinite(floor_m) or math.isfinite(ceiling_m):
+            raise FenceError(f"{at}: floor_m/ceiling_m given without frame (amsl or home)")
+        frame = "amsl"
+    else:
+        frame = str(raw_frame).strip().lower() if isinstance(raw_frame, str) else ""
+        if frame not in FRAMES:
+            raise FenceError(f"{at}: unknown frame {raw_frame!r} (expected amsl or home)")
+    if floor_m >= ceiling_m:
+        raise FenceError(f"{at}: floor_m {floor_m:g} is not below ceiling_m {ceiling_m:g}")
+    return floor_m, ceiling_m, frame
+
+
+def _parse_plan(data: dict, where: str) -> list[Fence]:
+    gf = data.get("geoFence")
+    if gf is None:
+        return []
+    if not isinstance(gf, dict):
+        raise FenceError(f"{where}: geoFence is not an object")
+    version = gf.get("version", 2)
+    if version != 2:
+        raise FenceError(f"{where}: geoFence version {version!r} is not supported (expected 2)")
+    fences: list[Fence] = []
+    for key in ("polygons", "circles"):
+        items = gf.get(key, [])
+        if not isinstance(items, list):
+            raise FenceError(f"{where}: geoFence.{key} is not a list")
+        for i, item in enumerate(items):
+            fences.append(_parse_plan_item(item, key[:-1], i, where))
+    return fences
+
+
+def _parse_plan_item(item: Any, what: str, index: int, where: str) -> Fence:
+    at = f"{where}: geoFence {what} {index}"
+    if not isinstance(item, dict):
+        raise FenceError(f"{at}: not an object")
+    name = item.get("name", f"{what} {index}")
+    if not isinstance(name, str) or not name.strip():
+        raise FenceError(f"{at}: name must be a non-empty string, got {name!r}")
+    name = name.strip()
+    at = f"{at} ({name!r})"
+    inclusion = item.get("inclusion")
+    if not isinstance(inclusion, bool):
+        raise FenceError(f"{at}: inclusion must be true or false, got {inclusion!r}")
+    kind = "inclusion" if inclusion else "exclusion"
+    if what == "circle":
+        circle = item.get("circle")
+        if not isinstance(circle, dict):
+            raise FenceError(f"{at}: no circle object")
+        lat, lon = _latlon(circle.get("center"), at, "center")
+        radius = circle.get("radius")
+        if not _is_number(radius) or not math.isfinite(radius) or radius <= 0:
+            raise FenceError(f"{at}: circle without a positive radius (got {radius!r})")
+        return Fence(name=name, kind=kind, shape="circle", centre_deg=(lat, lon),
+                     radius_m=float(radius), source=at)
+    vertices = item.get("polygon")
+    if not isinstance(vertices, list):
+        raise FenceError(f"{at}: no polygon vertex list")
+    ring = _ring([_latlon(v, at, f"vertex {m}") for m, v in enumerate(vertices)], at, "polygon")
+    parts = ((ring,),)
+    _check_polygons(parts, at)
+    return Fence(name=name, kind=kind, shape="polygon", polygons_deg=parts, source=at)
+
+
+# --------------------------------------------------------------------------- describe
+
+
+def describe(fences: list[Fence], frame: LocalFrame | None = None) -> str:
+    """What was understood, one line per fence (for ``uavmon fence check``)."""
+    if not fences:
+        return "no fences"
+    lines = [f"{len(fences)} fence{'s' if len(fences) != 1 else ''}:"]
+    for f in fences:
+        if f.shape == "circle":
+            lat, lon = f.centre_deg
+            geo = f"circle centre {lat:.7f}, {lon:.7f} radius {f.radius_m:g} m"
+            own = frame or LocalFrame(lat, lon, 0.0)
+        else:
+            lat, lon = f.vertices_deg[0]
+            own = frame or LocalFrame(lat, lon, 0.0)
+            nv = sum(len(r) for p in f.polygons_deg for r in p)
+            holes = sum(len(p) - 1 for p in f.polygons_deg)
+            parts = len(f.polygons_deg)
+            geo = (f"polygon {nv} vertices" + (f", {parts} parts" if parts > 1 else "")
+                   + (f", {holes} hole{'s' if holes > 1 else ''}" if holes else ""))
+        region = f.to_shapely(own)
+        geo += f", area {region.area / 1e6:.4g} km², perimeter {region.length:.0f} m"
+        alt = []
+        if math.isfinite(f.floor_m):
+            alt.append(f"floor {f.floor_m:g} m")
+        if math.isfinite(f.ceiling_m):
+            alt.append(f"ceiling {f.ceiling_m:g} m")
+        alts = (", ".join(alt) + (" AMSL" if f.frame == "amsl" else " above home")) if alt else "all altitudes"
+        lines.append(f"  {f.kind} {f.name!r}: {geo}; {alts}")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+class _Edges:
+    """The edges of some polygon fences, grouped by fence, as flat arrays for reduceat."""
+
+    __slots__ = ("cols", "ax", "ay", "dx", "dy", "inv_len2", "slope_x", "offsets")
+
+    def __init__(self, cols: np.ndarray, segs: list[np.ndarray]):
+        self.cols = np.asarray(cols, dtype=np.intp)
+        allseg = np.vstack(segs)
+        self.ax, self.ay = allseg[:, 0].copy(), allseg[:, 1].copy()
+        self.dx, self.dy = allseg[:, 2] - allseg[:, 0], allseg[:, 3] - allseg[:, 1]
+        len2 = self.dx ** 2 + self.dy ** 2
+        self.inv_len2 = np.where(len2 > 0, 1.0 / np.where(len2 > 0, len2, 1.0), 0.0)
+        self.slope_x = np.where(self.dy != 0, self.dx / np.where(self.dy != 0, self.dy, 1.0), 0.0)
+        self.offsets = np.cumsum([0] + [len(e) for e in segs[:-1]]).astype(np.intp)
+
+    def signed_distance(self, e: np.ndarray, n: np.ndarray) -> np.ndarray:
+        """(K, len(cols)) signed distance of points to each polygon (positive outside).
+
+        The sign is the crossing-number parity over every ring (even-odd: holes, parts
+        and either winding order work), the magnitude the distance to the nearest edge.
+        """
+        px, py = e[:, None], n[:, None]
+        wx, wy = px - self.ax, py - self.ay
+        t = np.clip((wx * self.dx + wy * self.dy) * self.inv_len2, 0.0, 1.0)
+        ex, ey = wx - t * self.dx, wy - t * self.dy
+        d2 = np.minimum.reduceat(ex * ex + ey * ey, self.offsets, axis=1)
+        # Half-open rule on y (an edge counts when it straddles the ray to +east), so a
+        # ray through a vertex is counted once.
+        straddle = (wy < 0) != (wy < self.dy)
+        crosses = straddle & (wx < wy * self.slope_x)
+        inside = np.add.reduceat(crosses, self.offsets, axis=1, dtype=np.intp) & 1
+        d = np.sqrt(d2)
+        return np.where(inside == 1, -d, d)
+
+
+class Scene:
+    """Fences (and the global altitude limits) projected on one vehicle's ``LocalFrame``.
+
+    Built once per vehicle and frame (``project``); ``clearance`` is vectorised over points
+    and fences. Column ``j`` of every result is ``names[j]``: the fences in the order
+    given, then ``"min altitude"`` / ``"max altitude"`` when those limits are set.
+    """
+
+    def __init__(self, frame: LocalFrame, fences: list[Fence], min_alt_m: float = NAN,
+                 max_alt_m: float = NAN):
+        self.frame = frame
+        self.names: list[str] = []
+        self.kinds: list[str] = []  # inclusion | exclusion | altitude
+        self.shapes: list[str] = []  # polygon | circle | min_alt | max_alt
+        floor_u, ceil_u, sign = [], [], []
+        poly_cols, poly_segs, bbox = [], [], []
+        circle_cols, circles = [], []
+        for j, f in enumerate(fences):
+            self.names.append(f.name)
+            self.kinds.append(f.kind)
+            self.shapes.append(f.shape)
+            floor_u.append(f.floor_up_m(frame))
+            ceil_u.append(f.ceiling_up_m(frame))
+            sign.append(1.0 if f.kind == "exclusion" else -1.0)
+            if f.shape == "circle":
+                e, n, _ = frame.to_enu(f.centre_deg[0], f.centre_deg[1], 0.0)
+                circles.append((float(e), float(n), f.radius_m))
+                circle_cols.append(j)
+                continue
+            segs = []
+            for rings in f.polygons_deg:
+                for ring in rings:
+                    a = _ring_enu(ring, frame)
+                    segs.append(np.hstack([a, np.roll(a, -1, axis=0)]))
+            seg = np.vstack(segs)
+            poly_cols.append(j)
+            poly_segs.append(seg)
+            bbox.append((seg[:, 0].min(), seg[:, 1].min(), seg[:, 0].max(), seg[:, 1].max()))
+        alt_cols, alt_sign, alt_limit = [], [], []
+        for limit, s, label in ((min_alt_m, 1.0, "min altitude"), (max_alt_m, -1.0, "max altitude")):
+            if math.isfinite(limit):
+                alt_cols.append(len(self.names))
+                self.names.append(label)
+                self.kinds.append("altitude")
+                self.shapes.append("min_alt" if s > 0 else "max_alt")
+                floor_u.append(-math.inf)
+                ceil_u.append(math.inf)
+                sign.append(1.0)
+                alt_sign.append(s)
+                alt_limit.append(limit - frame.alt0_m)
+        self.floor_u = np.array(floor_u, dtype=float)
+        self.ceil_u = np.array(ceil_u, dtype=float)
+        #: +1 exclusion (clearance = sd), -1 inclusion (clearance = -sd).
+        self.sign = np.array(sign, dtype=float)
+        self.poly_cols = np.array(poly_cols, dtype=np.intp)
+        self._poly_segs = poly_segs
+        self._poly_bbox = np.array(bbox, dtype=float).reshape(-1, 4)
+        self._poly_exclusion = self.sign[self.poly_cols] > 0 if poly_cols else np.zeros(0, bool)
+        self._all_edges = _Edges(self.poly_cols, poly_segs) if poly_cols else None
+        self._edge_cache: dict[bytes, _Edges] = {}
+        self.circle_cols = np.array(circle_cols, dtype=np.intp)
+        c = np.array(circles, dtype=float).reshape(-1, 3)
+        self._circle_e, self._circle_n, self._circle_r = c[:, 0], c[:, 1], c[:, 2]
+        self.alt_cols = np.array(alt_cols, dtype=np.intp)
+        self._alt_sign = np.array(alt_sign, dtype=float)
+        self._alt_limit_u = np.array(alt_limit, dtype=float)
+
+    @property
+    def size(self) -> int:
+        return len(self.names)
+
+    def horizontal_signed_distance(self, e: np.ndarray, n: np.ndarray,
+                                   poly_edges: "_Edges | None" = None) -> np.ndarray:
+        """(K, F) signed horizontal distance to each fence's region (positive outside).
+
+        Altitude columns are −∞ (no horizontal extent). With ``poly_edges``, only those
+        polygon columns are computed; the other polygon columns are left NaN.
+        """
+        e = np.asarray(e, dtype=float).reshape(-1)
+        n = np.asarray(n, dtype=float).reshape(-1)
+        out = np.full((e.shape[0], self.size), -np.inf)
+        edges = self._all_edges if poly_edges is None else poly_edges
+        if edges is not None and len(self.poly_cols):
+            if poly_edges is not None:
+                out[:, self.poly_cols] = np.nan
+            if len(edges.cols):
+                out[:, edges.cols] = edges.signed_distance(e, n)
+        if len(self.circle_cols):
+            out[:, self.circle_cols] = (np.hypot(e[:, None] - self._circle_e, n[:, None] - self._circle_n)
+                                        - self._circle_r)
+        return out
+
+    def _combine(self, qh: np.ndarray, u: np.ndarray) -> np.ndarray:
+        qv = np.maximum(self.floor_u - u, u - self.ceil_u)
+        sd = np.hypot(np.maximum(qh, 0.0), np.maximum(qv, 0.0)) + np.minimum(np.maximum(qh, qv), 0.0)
+        out = self.sign * sd
+        if len(self.alt_cols):
+            out[:, self.alt_cols] = self._alt_sign * (u - self._alt_limit_u)
+        return out
+
+    def clearance(self, points_enu: np.ndarray, reach_m: float | None = None,
+                  force_cols: np.ndarray | None = None) -> np.ndarray:
+        """(K, F) distance of each point to each fence's violating region (≤ 0: violating).
+
+        The extrusion of the horizontal signed distance ``qh`` by the altitude band's
+        ``qv``: ``sd = |(max(qh,0), max(qv,0))| + min(max(qh,qv), 0)``, exact, so a sphere
+        of radius r at a point reaches the violating region iff its clearance is ≤ r.
+
+        With ``reach_m`` (the largest ``|p_k - p_0| + r_k`` of the caller, margins
+        included), exclusion polygons whose bounding box lies beyond ``reach_m`` of the
+        first point are not computed: clearance is 1-Lipschitz, so none of the points
+        can come within its radius of them; their columns hold the (lower-bound) bounding
+        box clearance of the first point minus its distance to each point. Columns in
+        ``force_cols`` are always computed exactly.
+        """
+        p = np.asarray(points_enu, dtype=float).reshape(-1, 3)
+        u = p[:, 2:3]
+        edges = None
+        far = None
+        if reach_m is not None and len(self.poly_cols) and self._poly_exclusion.any():
+            lb = self._bbox_clearance(p[0])
+            far = self._poly_exclusion & (lb > reach_m)
+            if force_cols is not None and len(force_cols):
+                far &= ~np.isin(self.poly_cols, force_cols)
+            if far.any():
+                edges = self._edges_for(~far)
+            else:
+                far = None
+        qh = self.horizontal_signed_distance(p[:, 0], p[:, 1], edges)
+        out = self._combine(qh, u)
+        if far is not None:
+            step = np.linalg.norm(p - p[0], axis=1)
+            out[:, self.poly_cols[far]] = lb[far] - step[:, None]
+        return out
+
+    def _bbox_clearance(self, point: np.ndarray) -> np.ndarray:
+        """(Fp,) a lower bound of each polygon's 3-D distance from ``point`` (its bbox × band)."""
+        b = self._poly_bbox
+        dx = np.maximum(np.maximum(b[:, 0] - point[0], point[0] - b[:, 2]), 0.0)
+        dy = np.maximum(np.maximum(b[:, 1] - point[1], point[1] - b[:, 3]), 0.0)
+        cols = self.poly_cols
+        dz = np.maximum(np.maximum(self.floor_u[cols] - point[2], point[2] - self.ceil_u[cols]), 0.0)
+        return np.sqrt(dx * dx + dy * dy + dz * dz)
+
+    def _edges_for(self, near: np.ndarray) -> _Edges:
+        key = near.tobytes()
+        edges = self._edge_cache.get(key)
+        if edges is None:
+            if len(self._edge_cache) > 256:
+                self._edge_cache.clear()
+            idx = np.flatnonzero(near)
+            if len(idx):
+                edges = _Edges(self.poly_cols[idx], [self._poly_segs[i] for i in idx])
+            else:
+                edges = _Edges.__new__(_Edges)
+                edges.cols = np.zeros(0, dtype=np.intp)
+            self._edge_cache[key] = edges
+        return edges
+
+    def breach_types(self, point_enu: np.ndarray, clearance: np.ndarray | None = None) -> np.ndarray:
+        """(F,) FENCE_STATUS breach type of one point against each column (0 when compliant).
+
+        Boundary (3) for an exclusion fence entered and for an inclusion fence left
+        sideways; minimum (1) / maximum (2) altitude for an inclusion fence left through
+        its floor / ceiling and for the global altitude limits.
+        """
+        p = np.asarray(point_enu, dtype=float).reshape(1, 3)
+        c = self.clearance(p)[0] if clearance is None else clearance
+        violating = c <= EDGE_TOLERANCE_M
+        out = np.where(violating, BREACH_BOUNDARY, BREACH_NONE)
+        if not violating.any():
+            return out
+        qh = self.horizontal_signed_distance(p[:, 0], p[:, 1])[0]
+        u = p[0, 2]
+        incl = violating & (self.sign < 0) & (qh < -EDGE_TOLERANCE_M)
+        out = np.where(incl & (u < self.floor_u + EDGE_TOLERANCE_M), BREACH_MINALT, out)
+        out = np.where(incl & (u > self.ceil_u - EDGE_TOLERANCE_M), BREACH_MAXALT, out)
+        for j, s in zip(self.alt_cols, self._alt_sign):
+            if violating[j]:
+                out[j] = BREACH_MINALT if s > 0 else BREACH_MAXALT
+        return out
+
+
+def project(fences: list[Fence], frame: LocalFrame, min_alt_m: float = NAN,
+            max_alt_m: float = NAN) -> Scene:
+    """The ``Scene`` of ``fences`` on ``frame`` with the global AMSL altitude limits."""
+    return Scene(frame, list(fences), min_alt_m, max_alt_m)
+
+
+def violates(fence: Fence, frame: LocalFrame, points_enu: np.ndarray) -> np.ndarray:
+    """(K,) whether each point violates ``fence`` (on the edge counts as violating)."""
+    return project([fence], frame).clearance(points_enu)[:, 0] <= EDGE_TOLERANCE_M
+
+
+__all__ = [
+    "Fence", "Scene", "load_fences", "parse_fences", "describe", "project", "violates",
+    "circle_fence", "polygon_fence", "EDGE_TOLERANCE_M", "BREACH_NONE", "BREACH_MINALT",
+    "BREACH_MAXALT", "BREACH_BOUNDARY",
+]

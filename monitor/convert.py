@@ -1,0 +1,179 @@
+"""MAVLink messages (as field dicts) into ``TelemetrySample``: the one conversion point.
+
+In: ``(message name, fields, t_s)`` for one vehicle, where ``fields`` uses the MAVLink
+field names (what MAVSDK's MavlinkDirect JSON and pymavlink's ``to_dict()`` both give).
+Out: a ``TelemetrySample`` on each position update, fused with the latest attitude,
+pressure and IMU; ``None`` for messages that only update that latest state.
+
+Every field is checked here: NaN or infinite values, coordinates out of range, no fix
+(``lat = lon = 0`` in GLOBAL_POSITION_INT, ``fix_type < 3`` in GPS_RAW_INT) raise
+``TelemetryRejected`` with a short reason that the caller counts.
+
+Position comes from GLOBAL_POSITION_INT; GPS_RAW_INT stands in only while a vehicle
+sends no GLOBAL_POSITION_INT (``RAW_GPS_FALLBACK_S``), as some telemetry radios strip it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from .errors import TelemetryRejected
+from .messages import NAN, TelemetrySample
+
+RAW_GPS_FALLBACK_S = 3.0
+MAX_SPEED_M_S = 150.0
+ALT_RANGE_M = (-500.0, 20000.0)
+PRESSURE_RANGE_HPA = (100.0, 1200.0)
+MAX_GYRO_RAD_S = 35.0
+MAX_ACC_M_S2 = 160.0
+
+#: Messages this converter reads; the ingest subscribes to these only.
+MESSAGES = (
+    "HEARTBEAT", "GLOBAL_POSITION_INT", "GPS_RAW_INT", "ATTITUDE", "SCALED_PRESSURE",
+    "SCALED_IMU", "HIGHRES_IMU", "VFR_HUD",
+)
+
+
+def _num(fields: dict, key: str, scale: float = 1.0) -> float:
+    try:
+        value = float(fields[key]) * scale
+    except KeyError:
+        raise TelemetryRejected("missing_field", key) from None
+    except (TypeError, ValueError):
+        raise TelemetryRejected("bad_field", f"{key}={fields[key]!r}") from None
+    if not math.isfinite(value):
+        raise TelemetryRejected("non_finite", f"{key}={value}")
+    return value
+
+
+def _checked(name: str, value: float, low: float, high: float) -> float:
+    if not low <= value <= high:
+        raise TelemetryRejected("out_of_range", f"{name}={value:g}")
+    return value
+
+
+@dataclass
+class TelemetryFuser:
+    """Per-vehicle state of the conversion: the latest non-position fields."""
+
+    vehicle_id: int
+    attitude: tuple[float, float, float] = (NAN, NAN, NAN)
+    press_hpa: float = NAN
+    gyro: tuple[float, float, float] = (NAN, NAN, NAN)
+    acc: tuple[float, float, float] = (NAN, NAN, NAN)
+    last_gpi_t_s: float = -math.inf
+    counts: dict[str, int] = field(default_factory=dict)
+
+    def update(self, name: str, fields: dict, t_s: float) -> TelemetrySample | None:
+        """Fold one message in; return a sample when it carries a position."""
+        if name == "GLOBAL_POSITION_INT":
+            self.last_gpi_t_s = t_s
+            return self._global_position(fields, t_s)
+        if name == "GPS_RAW_INT":
+            if t_s - self.last_gpi_t_s < RAW_GPS_FALLBACK_S:
+                return None
+            return self._raw_gps(fields, t_s)
+        if name == "ATTITUDE":
+            roll = _checked("roll", _num(fields, "roll"), -math.pi - 0.01, math.pi + 0.01)
+            pitch = _checked("pitch", _num(fields, "pitch"), -math.pi - 0.01, math.pi + 0.01)
+            yaw = _checked("yaw", _num(fields, "yaw"), -2 * math.pi - 0.01, 2 * math.pi + 0.01)
+            self.attitude = (roll, pitch, yaw)
+        elif name == "SCALED_PRESSURE":
+            self.press_hpa = _checked("press_abs", _num(fields, "press_abs"), *PRESSURE_RANGE_HPA)
+        elif name == "SCALED_IMU":
+            self.gyro = tuple(  # type: ignore[assignment]
+                _checked(k, _num(fields, k, 1e-3), -MAX_GYRO_RAD_S, MAX_GYRO_RAD_S)
+                for k in ("xgyro", "ygyro", "zgyro"))
+            self.acc = tuple(  # type: ignore[assignment]
+                _checked(k, _num(fields, k, 9.80665e-3), -MAX_ACC_M_S2, MAX_ACC_M_S2)
+                for k in ("xacc", "yacc", "zacc"))
+        elif name == "HIGHRES_IMU":
+            self.gyro = tuple(  # type: ignore[assignment]
+                _checked(k, _num(fields, k), -MAX_GYRO_RAD_S, MAX_GYRO_RAD_S)
+                for k in ("xgyro", "ygyro", "zgyro"))
+            self.acc = tuple(  # type: ignore[assignment]
+                _checked(k, _num(fields, k), -MAX_ACC_M_S2, MAX_ACC_M_S2)
+                for k in ("xacc", "yacc", "zacc"))
+            if "abs_pressure" in fields and not self._pressure_from_scaled():
+                self.press_hpa = _checked("abs_pressure", _num(fields, "abs_pressure"),
+                                          *PRESSURE_RANGE_HPA)
+        return None
+
+    def _pressure_from_scaled(self) -> bool:
+        return math.isfinite(self.press_hpa)
+
+    def _sample(self, t_s: float, lat: float, lon: float, alt: float,
+                vn: float, ve: float, vd: float, time_boot_s: float) -> TelemetrySample:
+        return TelemetrySample(
+            vehicle_id=self.vehicle_id, t_s=t_s, lat_deg=lat, lon_deg=lon, alt_m=alt,
+            vn_m_s=vn, ve_m_s=ve, vd_m_s=vd,
+            roll_rad=self.attitude[0], pitch_rad=self.attitude[1], yaw_rad=self.attitude[2],
+            press_hpa=self.press_hpa,
+            gyro_x_rad_s=self.gyro[0], gyro_y_rad_s=self.gyro[1], gyro_z_rad_s=self.gyro[2],
+            acc_x_m_s2=self.acc[0], acc_y_m_s2=self.acc[1], acc_z_m_s2=self.acc[2],
+            time_boot_s=time_boot_s,
+        )
+
+    def _position(self, fields: dict) -> tuple[float, float, float]:
+        lat_e7, lon_e7 = _num(fields, "lat"), _num(fields, "lon")
+        if lat_e7 == 0 and lon_e7 == 0:
+            raise TelemetryRejected("no_fix", "lat = lon = 0")
+        lat = _checked("lat", lat_e7 * 1e-7, -90.0, 90.0)
+        lon = _checked("lon", lon_e7 * 1e-7, -180.0, 180.0)
+        alt = _checked("alt", _num(fields, "alt", 1e-3), *ALT_RANGE_M)
+        return lat, lon, alt
+
+    def _global_position(self, fields: dict, t_s: float) -> TelemetrySample:
+        lat, lon, alt = self._position(fields)
+        vn, ve, vd = (_checked(k, _num(fields, k, 0.01), -MAX_SPEED_M_S, MAX_SPEED_M_S)
+                      for k in ("vx", "vy", "vz"))
+        boot = _num(fields, "time_boot_ms", 1e-3) if "time_boot_ms" in fields else NAN
+        return self._sample(t_s, lat, lon, alt, vn, ve, vd, boot)
+
+    def _raw_gps(self, fields: dict, t_s: float) -> TelemetrySample:
+        if "fix_type" in fields and _num(fields, "fix_type") < 3:
+            raise TelemetryRejected("no_fix", f"fix_type={fields['fix_type']}")
+        lat, lon, alt = self._position(fields)
+        vn = ve = NAN
+        vel = fields.get("vel", 65535)
+        cog = fields.get("cog", 65535)
+        if vel != 65535 and cog != 65535:
+            speed = _checked("vel", _num(fields, "vel", 0.01), 0.0, MAX_SPEED_M_S)
+            course = math.radians(_num(fields, "cog", 0.01))
+            vn, ve = speed * math.cos(course), speed * math.sin(course)
+        boot = _num(fields, "time_usec", 1e-6) if "time_usec" in fields else NAN
+        return self._sample(t_s, lat, lon, alt, vn, ve, NAN, boot)
+
+
+def samples_from_mavlink(stream, counts: dict[str, int] | None = None):
+    """TelemetrySamples of ``(t_s, system_id, packed MAVLink bytes)`` items (the simulator's
+    output, or a tlog's records): parsed with pymavlink, fused per system id, rejections
+    counted by reason into ``counts``. Only autopilot components (id 1) are vehicles."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    parser = mavlink2.MAVLink(None)
+    parser.robust_parsing = True
+    fusers: dict[int, TelemetryFuser] = {}
+    counts = {} if counts is None else counts
+    for t_s, _sysid, data in stream:
+        try:
+            msgs = parser.parse_buffer(data) or []
+        except mavlink2.MAVError:
+            counts["bad_frame"] = counts.get("bad_frame", 0) + 1
+            continue
+        for msg in msgs:
+            name = msg.get_type()
+            if name not in MESSAGES or msg.get_srcComponent() != 1:
+                continue
+            sid = msg.get_srcSystem()
+            fuser = fusers.get(sid)
+            if fuser is None:
+                fuser = fusers[sid] = TelemetryFuser(sid)
+            try:
+                sample = fuser.update(name, msg.to_dict(), t_s)
+            except TelemetryRejected as e:
+                counts[e.reason] = counts.get(e.reason, 0) + 1
+                continue
+            if sample is not None:
+                yield sample

@@ -1,0 +1,485 @@
+"""Envelope stage: a predicted path becomes calibrated radii and oriented circles (§IV-B.2).
+
+In: a ``PredictedPath`` (centres (H, 3) ENU m at the newest row's time + horizons, the
+predictor's own spread ``sigma_m`` (H,)), the recognised state and the vehicle's ``Track``.
+Out: ``radii(...)`` (H,) metres such that the true position at t + h lies inside the sphere
+of that radius about the centre with the configured probability, ``normals(...)`` (H, 3)
+unit vectors (direction of travel, formula (18)) and, for plotting, ``circle_points`` of
+each circle (formulas (19)–(24), Algorithm 2).
+
+How a radius is made::
+
+    r(h) = q_p(predictor, state, h, rate) · sigma(h) · f_h(vehicle)
+
+* ``sigma(h)`` is the predictor's own spread (formula (16)/(17) for the Adams model,
+  covariance- or residual-based for the others).
+* ``q_p`` is a split-conformal quantile (Mondrian per recognised state, horizon and link
+  rate bucket) of the normalised score ``|p_true(t + h) - c(h)| / sigma(h)`` on held-out
+  simulator flights, written by ``uavmon train predictors`` into
+  ``monitor/models/pred_envelope.{npz,json}``. Formula (16) alone is not calibrated: the
+  table is what turns the spread into a radius with a stated probability.
+* ``f_h`` is the vehicle's own online correction (adaptive conformal inference, Gibbs &
+  Candès 2021): every past prediction whose horizon has elapsed is checked against the
+  position the track then recorded; a miss widens ``f_h`` by ``exp(gamma·p)``, a hit narrows
+  it by ``exp(-gamma·(1 - p))``, so over a flight the vehicle's own miss rate is driven to
+  ``1 - p`` whatever generator or autopilot produced it. This is what carries the
+  calibration to flights unlike the simulator's, and it widens the envelope by itself when
+  the link rate drops or the vehicle's recent residuals grow.
+
+``sigma_m`` is read as a radial RMS spread in metres, ``sqrt(E|error|²)`` (the combination
+of formula (17)). Unknown predictor or no table: ``Envelope.calibrated`` is False and ``q_p``
+falls back to ``sqrt(-ln(1 - p))``, the p-quantile of ``|e|/sigma`` for a horizontal
+isotropic Gaussian error (1.73 at 95 %); the online factor still applies. The envelope keeps its per-vehicle online state keyed by the ``Track`` (weakly),
+so one instance may serve one vehicle or many.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import weakref
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import ModelFileError
+from .messages import FLIGHT_STATES
+from .protocols import PredictedPath
+from .track import Track
+
+ENVELOPE_FORMAT = "uavmon.pred_envelope"
+ENVELOPE_VERSION = 1
+MODELS_DIR = Path(__file__).resolve().parent / "models"
+DEFAULT_ENVELOPE_PATH = MODELS_DIR / "pred_envelope.npz"
+
+#: Link-rate buckets by grid step (s): <=0.15 (7-10 Hz), <=0.3, <=0.6, beyond (1 Hz).
+DT_BUCKET_EDGES_S: tuple[float, ...] = (0.15, 0.3, 0.6)
+#: Probabilities the tables hold quantiles for; other probabilities are interpolated.
+TABLE_PROBABILITIES: tuple[float, ...] = (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.92, 0.94, 0.95,
+                                          0.96, 0.97, 0.98, 0.99, 0.995)
+#: Table row order: the five states, then "any" (pooled, for an unknown state).
+TABLE_STATES: tuple[str, ...] = FLIGHT_STATES + ("any",)
+
+
+_EPS = 1e-9
+
+
+# ----------------------------------------------------------------------------- geometry
+def travel_normals(p_now: np.ndarray, centres: np.ndarray,
+                   fallback: np.ndarray | None = None) -> np.ndarray:
+    """Unit normals of formula (18): the direction from each predicted point's predecessor
+    (``p_now`` for the first) to it. Where the path does not move (hover), the previous
+    normal is kept, and before any movement ``fallback`` (default up, a horizontal circle)."""
+    centres = np.asarray(centres, dtype=float)
+    prev = np.vstack([np.asarray(p_now, dtype=float)[None, :], centres[:-1]])
+    d = centres - prev
+    norm = np.linalg.norm(d, axis=1)
+    out = np.empty_like(d)
+    last = np.array([0.0, 0.0, 1.0]) if fallback is None else np.asarray(fallback, float)
+    moving = norm > 1e-6
+    if moving.all():
+        return d / norm[:, None]
+    for i in range(len(d)):
+        if moving[i]:
+            last = d[i] / norm[i]
+        out[i] = last
+    # Points before the first movement take the first travel direction, if there is one.
+    if moving.any() and not moving[0]:
+        first = int(np.argmax(moving))
+        out[:first] = out[first]
+    return out
+
+
+def givens_matrix(normal: np.ndarray) -> np.ndarray:
+    """The product of two Givens rotations G (formula (21)) with ``G @ n = (0, 0, 1)``.
+
+    Formula (22) names the two rotation factors: β turns the normal about the z axis
+    into the x–z plane (its azimuth) and α then about the y axis onto z (90° minus its
+    elevation). They are computed with ``atan2`` here, which is what the arcsines of (22)
+    determine up to the quadrant, so every direction (including straight up or down) maps
+    exactly. ``G`` is orthogonal, so ``G⁻¹ = Gᵀ`` (formula (23)).
+    """
+    n = np.asarray(normal, dtype=float)
+    norm = float(np.linalg.norm(n))
+    if not norm > _EPS:
+        return np.eye(3)
+    a, b, c = n / norm
+    rho = math.hypot(a, b)
+    beta = math.atan2(b, a)  # azimuth: zero the y component
+    elevation = math.atan2(c, rho)
+    alpha = elevation - math.pi / 2.0  # then rotate (rho, 0, c) onto +z
+    cb, sb = math.cos(beta), math.sin(beta)
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    g_alpha = np.array([[ca, 0.0, sa], [0.0, 1.0, 0.0], [-sa, 0.0, ca]])
+    g_beta = np.array([[cb, sb, 0.0], [-sb, cb, 0.0], [0.0, 0.0, 1.0]])
+    return g_alpha @ g_beta
+
+
+def circle_points(centre: np.ndarray, normal: np.ndarray, radius: float, n: int = 24) -> np.ndarray:
+    """(n, 3) points of the confidence circle about ``centre`` orthogonal to ``normal``.
+
+    Formula (19) draws the circle of ``radius`` in the x–y plane; formula (23) turns it
+    with ``G⁻¹`` into the plane orthogonal to the normal and formula (24) shifts it to the
+    predicted point.
+    """
+    t = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
+    flat = np.stack([radius * np.cos(t), radius * np.sin(t), np.zeros_like(t)], axis=1)
+    g = givens_matrix(normal)
+    return flat @ g + np.asarray(centre, dtype=float)[None, :]  # rows of G^T @ p
+
+
+def regression_interval_radius(residual_std: float | np.ndarray, n: int,
+                               x0: float | np.ndarray, x_mean: float | np.ndarray,
+                               sxx: float | np.ndarray) -> np.ndarray:
+    """Formula (16): the prediction-interval half width of a regression at ``x0``.
+
+    ``r0 = S·sqrt(1 + 1/n + (x0 - x̄)² / Σ(xᵢ - x̄)²)`` with ``S`` the residual standard
+    deviation, ``n`` samples, ``x̄`` their mean and ``sxx = Σ(xᵢ - x̄)²``. (The paper prints
+    ``x0 + x̄``; the centred form, standard for a prediction interval, is meant.) Arrays
+    broadcast, so one call gives the three axes; combine them with formula (17),
+    ``combine_axes``.
+    """
+    s = np.asarray(residual_std, dtype=float)
+    lever = (np.asarray(x0, dtype=float) - np.asarray(x_mean, dtype=float)) ** 2
+    lever = lever / np.maximum(np.asarray(sxx, dtype=float), _EPS)
+    return s * np.sqrt(1.0 + 1.0 / max(int(n), 1) + lever)
+
+
+def leverage_interval_radius(residual_std: float | np.ndarray, design: np.ndarray,
+                             x0: np.ndarray) -> np.ndarray:
+    """Formula (16) for a multiple regression: ``S·sqrt(1 + x0ᵀ (XᵀX)⁻¹ x0)``.
+
+    ``design`` is the (n, k) regressor matrix the fit used and ``x0`` (k,) or (m, k) the
+    regressors where the interval is wanted; with the columns (1, x) it equals
+    ``regression_interval_radius``.
+    """
+    x = np.asarray(design, dtype=float)
+    gram_inv = np.linalg.pinv(x.T @ x)
+    z = np.atleast_2d(np.asarray(x0, dtype=float))
+    lever = np.einsum("ij,jk,ik->i", z, gram_inv, z)
+    return np.asarray(residual_std, dtype=float)[..., None] * np.sqrt(1.0 + np.maximum(lever, 0.0))
+
+
+def combine_axes(r_axes: np.ndarray) -> np.ndarray:
+    """Formula (17): ``r = sqrt(r_x² + r_y² + r_z²)`` over the last axis."""
+    return np.sqrt(np.sum(np.square(r_axes), axis=-1))
+
+
+# -------------------------------------------------------------------------- calibration
+def conformal_quantile(scores: np.ndarray, probability: float) -> float:
+    """The split-conformal quantile: the ⌈(n + 1)·p⌉-th smallest score (``inf`` if n is too small)."""
+    s = np.sort(np.asarray(scores, dtype=float)[np.isfinite(scores)])
+    n = len(s)
+    k = math.ceil((n + 1) * probability)
+    if n == 0 or k > n:
+        return math.inf
+    return float(s[k - 1])
+
+
+def dt_bucket(dt_s: float) -> int:
+    """Index of the link-rate bucket of a track grid step (``DT_BUCKET_EDGES_S``)."""
+    return int(np.searchsorted(DT_BUCKET_EDGES_S, dt_s, side="left"))
+
+
+def grid_step_s(track: Track, rows: int = 8) -> float:
+    """The track's current grid step: the median spacing of its newest rows (0.1 s if unknown)."""
+    n = len(track)
+    if n < 2:
+        return 0.1
+    t = track.t[-min(n, rows):]
+    return float(np.median(np.diff(t)))
+
+
+def fit_calibration_table(scores: np.ndarray, state_idx: np.ndarray, horizon_idx: np.ndarray,
+                          bucket_idx: np.ndarray, n_horizons: int,
+                          min_count: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """Mondrian split-conformal table ``q[bucket, state, horizon, probability]``.
+
+    ``state_idx`` indexes ``FLIGHT_STATES`` (the *recognised* state, as at run time);
+    the last state row pools all states. A cell with fewer than ``min_count`` scores
+    takes its value from the pooled row of its bucket, then from all buckets pooled, so
+    every cell holds a finite quantile. Returns the table and the counts behind it.
+    """
+    n_b, n_s, n_p = len(DT_BUCKET_EDGES_S) + 1, len(TABLE_STATES), len(TABLE_PROBABILITIES)
+    q = np.full((n_b, n_s, n_horizons, n_p), np.nan)
+    counts = np.zeros((n_b, n_s, n_horizons), dtype=np.int64)
+    scores = np.asarray(scores, dtype=float)
+
+    def quantiles(sel: np.ndarray) -> np.ndarray:
+        return np.array([conformal_quantile(scores[sel], p) for p in TABLE_PROBABILITIES])
+
+    for h in range(n_horizons):
+        at_h = horizon_idx == h
+        pooled_all = quantiles(at_h)
+        for b in range(n_b):
+            in_b = at_h & (bucket_idx == b)
+            counts[b, -1, h] = int(in_b.sum())
+            pooled_b = quantiles(in_b) if counts[b, -1, h] >= min_count else pooled_all
+            q[b, -1, h] = pooled_b
+            for s in range(len(FLIGHT_STATES)):
+                sel = in_b & (state_idx == s)
+                counts[b, s, h] = int(sel.sum())
+                q[b, s, h] = quantiles(sel) if counts[b, s, h] >= min_count else pooled_b
+    # A quantile must not fall as the probability rises (ties/inf guard), nor be inf.
+    q = np.maximum.accumulate(np.where(np.isfinite(q), q, np.nan), axis=-1)
+    q = np.where(np.isfinite(q), q, np.nanmax(q) if np.isfinite(np.nanmax(q)) else 3.0)
+    return q, counts
+
+
+@dataclass
+class CalibrationTable:
+    """The conformal quantiles of one predictor."""
+
+    horizons_s: np.ndarray  # (H,)
+    quantiles: np.ndarray  # (buckets, states + 1, H, P)
+    counts: np.ndarray  # (buckets, states + 1, H)
+    aci_gamma: float = 0.05
+
+    def lookup(self, probability: float, bucket: int, state: str, horizons_s: np.ndarray) -> np.ndarray:
+        s = TABLE_STATES.index(state) if state in TABLE_STATES else len(TABLE_STATES) - 1
+        b = min(max(bucket, 0), self.quantiles.shape[0] - 1)
+        per_h = self.quantiles[b, s]  # (H, P)
+        probs = np.asarray(TABLE_PROBABILITIES)
+        col = np.array([np.interp(probability, probs, per_h[h]) for h in range(per_h.shape[0])])
+        return np.interp(horizons_s, self.horizons_s, col)
+
+
+def save_calibration(path: str | Path, tables: dict[str, CalibrationTable],
+                     header_extra: dict[str, Any] | None = None) -> None:
+    """Write ``path`` (.npz, no pickles) and its JSON header beside it (``.json``)."""
+    path = Path(path)
+    arrays: dict[str, np.ndarray] = {}
+    predictors: dict[str, Any] = {}
+    for name, tab in tables.items():
+        arrays[f"{name}__horizons_s"] = np.asarray(tab.horizons_s, dtype=float)
+        arrays[f"{name}__quantiles"] = np.asarray(tab.quantiles, dtype=float)
+        arrays[f"{name}__counts"] = np.asarray(tab.counts, dtype=np.int64)
+        predictors[name] = {"horizons": int(len(tab.horizons_s)),
+                            "shape": list(tab.quantiles.shape), "aci_gamma": tab.aci_gamma}
+    header = {"format": ENVELOPE_FORMAT, "version": ENVELOPE_VERSION,
+              "states": list(TABLE_STATES), "probabilities": list(TABLE_PROBABILITIES),
+              "dt_bucket_edges_s": list(DT_BUCKET_EDGES_S), "predictors": predictors}
+    header.update(header_extra or {})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, **arrays)
+    path.with_suffix(".json").write_text(json.dumps(header, indent=1, sort_keys=True) + "\n")
+
+
+def load_model_arrays(path: str | Path, fmt: str, version: int) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Header and arrays of a model file pair ``X.npz`` + ``X.json``, checked.
+
+    Missing, truncated, of another format or version: ``ModelFileError`` naming the file.
+    """
+    npz = Path(path)
+    if npz.suffix != ".npz":
+        npz = npz.with_suffix(".npz")
+    js = npz.with_suffix(".json")
+    for p in (npz, js):
+        if not p.is_file():
+            raise ModelFileError(f"{p}: model file missing")
+    try:
+        header = json.loads(js.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ModelFileError(f"{js}: not a readable JSON header ({e.__class__.__name__})") from e
+    if not isinstance(header, dict) or header.get("format") != fmt:
+        raise ModelFileError(f"{js}: not a {fmt} file (format {header.get('format') if isinstance(header, dict) else None!r})")
+    if header.get("version") != version:
+        raise ModelFileError(f"{js}: format version {header.get('version')!r}, this uavmon reads {version}")
+    try:
+        with np.load(npz, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as e:
+        raise ModelFileError(f"{npz}: truncated or not an npz archive ({e.__class__.__name__})") from e
+    return header, arrays
+
+
+_TABLE_CACHE: dict[str, dict[str, CalibrationTable]] = {}
+
+
+def load_calibration(path: str | Path) -> dict[str, CalibrationTable]:
+    """Every predictor's table in an envelope file (cached per path at module level)."""
+    key = str(Path(path).resolve())
+    if key in _TABLE_CACHE:
+        return _TABLE_CACHE[key]
+    header, arrays = load_model_arrays(path, ENVELOPE_FORMAT, ENVELOPE_VERSION)
+    n_b, n_s, n_p = len(DT_BUCKET_EDGES_S) + 1, len(TABLE_STATES), len(TABLE_PROBABILITIES)
+    if (list(header.get("states", [])) != list(TABLE_STATES)
+            or list(header.get("probabilities", [])) != list(TABLE_PROBABILITIES)
+            or list(header.get("dt_bucket_edges_s", [])) != list(DT_BUCKET_EDGES_S)):
+        raise ModelFileError(f"{path}: states, probabilities or rate buckets differ from this uavmon's")
+    tables: dict[str, CalibrationTable] = {}
+    for name, info in dict(header.get("predictors", {})).items():
+        try:
+            hs = arrays[f"{name}__horizons_s"]
+            q = arrays[f"{name}__quantiles"]
+            c = arrays[f"{name}__counts"]
+        except KeyError as e:
+            raise ModelFileError(f"{path}: array {e.args[0]} missing") from e
+        n_h = len(hs)
+        if hs.ndim != 1 or q.shape != (n_b, n_s, n_h, n_p) or c.shape != (n_b, n_s, n_h):
+            raise ModelFileError(f"{path}: arrays of predictor {name!r} have the wrong shape {q.shape}")
+        if not np.all(np.isfinite(q)) or not np.all(np.diff(hs) > 0):
+            raise ModelFileError(f"{path}: table of predictor {name!r} holds non-finite or unordered values")
+        tables[name] = CalibrationTable(hs.astype(float), q.astype(float), c,
+                                        float(info.get("aci_gamma", 0.05)))
+    _TABLE_CACHE[key] = tables
+    return tables
+
+
+# ------------------------------------------------------------------------ online state
+@dataclass
+class _Pending:
+    """Predictions issued and not yet fully checked against the track (ring of ``size``)."""
+
+    size: int
+    n_h: int
+    target_t: np.ndarray = field(init=False)
+    centres: np.ndarray = field(init=False)
+    radii: np.ndarray = field(init=False)
+    head: int = 0
+
+    def __post_init__(self) -> None:
+        self.target_t = np.full((self.size, self.n_h), np.inf)
+        self.centres = np.zeros((self.size, self.n_h, 3))
+        self.radii = np.zeros((self.size, self.n_h))
+
+
+class _OnlineState:
+    """One vehicle's adaptive factors (per horizon) and its pending predictions."""
+
+    def __init__(self, horizons_s: np.ndarray, gamma: float):
+        self.horizons_s = np.array(horizons_s, dtype=float)
+        self.log_f = np.zeros(len(self.horizons_s))
+        self.gamma = gamma
+        self.pending = _Pending(size=256, n_h=len(self.horizons_s))
+        self.last_t = -math.inf
+        self.checked = 0
+        self.misses = 0
+
+    def matches(self, horizons_s: np.ndarray) -> bool:
+        return len(horizons_s) == len(self.horizons_s) and np.allclose(horizons_s, self.horizons_s)
+
+
+# ----------------------------------------------------------------------------- Envelope
+class Envelope:
+    """Calibrated radii and circle normals for one predictor (see the module docstring)."""
+
+    def __init__(self, predictor_name: str, probability: float = 0.95,
+                 table: CalibrationTable | None = None, source: str = "",
+                 online: bool = True, aci_gamma: float | None = None,
+                 f_bounds: tuple[float, float] = (0.5, 6.0)):
+        if not 0.5 <= probability < 1.0:
+            raise ValueError(f"probability must be in [0.5, 1), got {probability}")
+        self.predictor_name = predictor_name
+        self.probability = float(probability)
+        self.table = table
+        self.source = source
+        self.calibrated = table is not None
+        self.online = online
+        self.aci_gamma = aci_gamma if aci_gamma is not None else (table.aci_gamma if table else 0.05)
+        self.log_f_bounds = (math.log(f_bounds[0]), math.log(f_bounds[1]))
+        self._fallback_q = math.sqrt(-math.log(1.0 - self.probability))
+        self._states: "weakref.WeakKeyDictionary[Track, _OnlineState]" = weakref.WeakKeyDictionary()
+
+    @classmethod
+    def load(cls, predictor_name: str, probability: float = 0.95, path: str = "", **options) -> "Envelope":
+        """The envelope of ``predictor_name`` from ``path`` (empty: the shipped calibration).
+
+        A predictor without a table (or no shipped file) gives an uncalibrated envelope
+        (``calibrated=False``); a file named explicitly that cannot be read raises
+        ``ModelFileError``.
+        """
+        if path:
+            tables = load_calibration(path)
+            source = str(path)
+        else:
+            try:
+                tables = load_calibration(DEFAULT_ENVELOPE_PATH)
+                source = str(DEFAULT_ENVELOPE_PATH)
+            except ModelFileError:
+                tables, source = {}, ""
+        return cls(predictor_name, probability, tables.get(predictor_name), source, **options)
+
+    # -- the two verbs the pipeline calls
+    def radii(self, path: PredictedPath, state: str, track: Track) -> np.ndarray:
+        """Radii (H,) m of the spheres that hold the true positions with ``probability``."""
+        h = np.asarray(path.horizons_s, dtype=float)
+        sigma = np.maximum(np.asarray(path.sigma_m, dtype=float), 0.05)
+        if self.table is not None:
+            q = self.table.lookup(self.probability, dt_bucket(grid_step_s(track)), state, h)
+        else:
+            q = np.full(len(h), self._fallback_q)
+        base = q * sigma
+        if not self.online or len(track) == 0:
+            return base
+        st = self._online_state(track, h)
+        self._check_matured(st, track)
+        r = base * np.exp(st.log_f)
+        self._remember(st, track, path, r)
+        return r
+
+    def normals(self, track: Track, path: PredictedPath) -> np.ndarray:
+        """(H, 3) unit directions of travel at each predicted point (formula (18))."""
+        p_now = track.pos[-1] if len(track) else np.asarray(path.centres_enu_m)[0]
+        return travel_normals(p_now, path.centres_enu_m)
+
+    def circles(self, track: Track, path: PredictedPath, radii: np.ndarray, n: int = 24) -> np.ndarray:
+        """(H, n, 3) points of every circle of the tube, for plotting (Algorithm 2)."""
+        normals = self.normals(track, path)
+        return np.stack([circle_points(c, nv, r, n)
+                         for c, nv, r in zip(path.centres_enu_m, normals, radii)])
+
+    def factors(self, track: Track) -> np.ndarray | None:
+        """The vehicle's current online widening factors per horizon (None before any)."""
+        st = self._states.get(track)
+        return None if st is None else np.exp(st.log_f)
+
+    # -- online correction
+    def _online_state(self, track: Track, h: np.ndarray) -> _OnlineState:
+        st = self._states.get(track)
+        t_now = track.t[-1]
+        if st is None or not st.matches(h):
+            st = _OnlineState(h, self.aci_gamma)
+            self._states[track] = st
+        elif t_now <= st.last_t - 1e-9 or (len(track) and track.t[0] > st.last_t + 1e-9 and st.last_t > -math.inf):
+            # The track was reset (a long gap) or rewound: the pending predictions refer to
+            # another stretch of flight. Keep the learnt factors, forget the pending ones.
+            st.pending = _Pending(size=st.pending.size, n_h=len(h))
+        st.last_t = t_now
+        return st
+
+    def _check_matured(self, st: _OnlineState, track: Track) -> None:
+        pend = st.pending
+        t = track.t
+        matured = pend.target_t <= t[-1] + 1e-9
+        if not matured.any():
+            return
+        rows, cols = np.nonzero(matured)
+        target = pend.target_t[rows, cols]
+        pos = track.pos
+        ok = target >= t[0]
+        where = np.stack([np.interp(target, t, pos[:, k]) for k in range(3)], axis=1)
+        err = np.linalg.norm(where - pend.centres[rows, cols], axis=1)
+        miss = (err > pend.radii[rows, cols]).astype(float)
+        miss_rate = 1.0 - self.probability
+        for j in range(len(st.horizons_s)):
+            sel = ok & (cols == j)
+            n = int(sel.sum())
+            if n:
+                m = float(miss[sel].sum())
+                st.log_f[j] += self.aci_gamma * (m - n * miss_rate)
+                st.checked += n
+                st.misses += int(m)
+        np.clip(st.log_f, *self.log_f_bounds, out=st.log_f)
+        pend.target_t[rows, cols] = np.inf
+
+    def _remember(self, st: _OnlineState, track: Track, path: PredictedPath, r: np.ndarray) -> None:
+        pend = st.pending
+        i = pend.head
+        pend.target_t[i] = track.t[-1] + st.horizons_s
+        pend.centres[i] = path.centres_enu_m
+        pend.radii[i] = r
+        pend.head = (i + 1) % pend.size

@@ -1,0 +1,346 @@
+"""The MAVSDK adapter: MAVLink links in, one bounded inbox per vehicle out.
+
+In: the ``--mavlink`` links (``udpin://HOST:PORT``, ``udp://`` likewise, ``tcp://HOST:PORT``
+as a client, ``serial://DEVICE:BAUD``). Out: ``(received_t_s, component_id, message name,
+fields JSON)`` items in each system's ``Inbox``, from MAVSDK's MavlinkDirect plugin.
+
+**Passive by default.** The service opens its own receive-only sockets and hands the bytes
+to one ``Mavsdk`` instance through a ``raw://`` connection (``pass_received_raw_bytes``).
+What MAVSDK would send (GCS heartbeats as system 245, pings, stream-rate requests) reaches
+only ``_on_outgoing``, which counts and drops it: nothing ever goes back to a vehicle.
+With ``service.active = true`` MAVSDK owns the links itself and talks as a ground station.
+
+Before MAVSDK sees a byte, ``monitor.frames`` splits it into frames so that the allow-list
+is kept, the number of tracked system ids is bounded (a burst from hundreds of unknown ids
+is counted, not tracked), and two sources claiming one system id are noticed and reported.
+
+MAVSDK callbacks only append to an ``Inbox`` (a bounded deque: full means counted drops)
+and, when the consumer sleeps, wake it with ``loop.call_soon_threadsafe``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import os
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+from urllib.parse import urlparse
+
+from .config import ServiceConfig
+from .convert import MESSAGES
+from .errors import ConfigError, ServiceError
+from .frames import crc_ok, split_frames
+
+log = logging.getLogger("uavmon.ingest")
+
+#: A second source may take over a system id once its first source is silent this long.
+SOURCE_HANDOVER_S = 3.0
+#: Distinct unknown system ids remembered for the report (beyond: counted only).
+MAX_UNKNOWN_IDS_REPORTED = 64
+
+
+@dataclass(frozen=True)
+class Link:
+    scheme: str  # udp | tcp | serial
+    host: str
+    port: int
+    device: str = ""
+    baud: int = 0
+
+    @classmethod
+    def parse(cls, url: str) -> "Link":
+        u = urlparse(url)
+        try:
+            if u.scheme in ("udpin", "udp"):
+                return cls("udp", u.hostname or "0.0.0.0", int(u.port))
+            if u.scheme in ("tcp", "tcpout"):
+                return cls("tcp", u.hostname or "127.0.0.1", int(u.port))
+            if u.scheme == "serial":
+                dev, _, baud = (u.netloc + u.path).rpartition(":")
+                return cls("serial", "", 0, device=dev, baud=int(baud or 57600))
+        except (TypeError, ValueError):
+            pass
+        raise ConfigError(f"--mavlink: cannot use {url!r} (udpin://HOST:PORT, tcp://HOST:PORT "
+                          f"or serial://DEVICE:BAUD)")
+
+
+class Inbox:
+    """Bounded hand-over from MAVSDK's callback thread to one vehicle's asyncio task."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, maxlen: int):
+        self._loop = loop
+        self._items: collections.deque = collections.deque()
+        self._maxlen = maxlen
+        self._event = asyncio.Event()
+        self._waiting = False
+        self.dropped = 0
+        self.received = 0
+
+    def offer(self, item) -> None:
+        """Any thread. Never blocks: a full inbox drops the item and counts it."""
+        self.received += 1
+        if len(self._items) >= self._maxlen:
+            self.dropped += 1
+            return
+        self._items.append(item)
+        if self._waiting:
+            self._waiting = False
+            self._loop.call_soon_threadsafe(self._event.set)
+
+    async def drain(self) -> list:
+        """Everything queued, waiting until there is something."""
+        while not self._items:
+            self._event.clear()
+            self._waiting = True
+            if self._items:  # raced with offer()
+                self._waiting = False
+                break
+            await self._event.wait()
+        items = []
+        popleft = self._items.popleft
+        for _ in range(len(self._items)):
+            items.append(popleft())
+        return items
+
+
+class _UdpReceiver(asyncio.DatagramProtocol):
+    def __init__(self, ingest: "MavlinkIngest", name: str):
+        self.ingest, self.name = ingest, name
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        self.ingest.feed(data, f"udp:{addr[0]}:{addr[1]}")
+
+    def error_received(self, exc: Exception) -> None:
+        log.debug("udp %s: %s", self.name, exc)
+
+
+class MavlinkIngest:
+    """Links → frame checks → MAVSDK → per-system MavlinkDirect taps → ``Inbox``."""
+
+    def __init__(self, cfg: ServiceConfig, on_system: Callable[[int], Inbox | None]):
+        self.cfg = cfg
+        self.links = [Link.parse(u) for u in cfg.mavlink]
+        self._on_system = on_system
+        self._allowed = frozenset(cfg.allow_system_ids)
+        self._tracked: set[int] = set()
+        self._owner: dict[int, tuple[str, float]] = {}
+        self._taps: dict[int, tuple] = {}
+        self._transports: list = []
+        self._tasks: list[asyncio.Task] = []
+        self._threads_stop = threading.Event()
+        self.mavsdk = None
+        self.stats = collections.Counter()
+        self.unknown_ids: dict[int, int] = {}
+        self.conflicts: dict[int, set[str]] = {}
+
+    # ---- lifecycle -------------------------------------------------------------------
+    async def start(self) -> None:
+        from mavsdk import ComponentType, Configuration, Mavsdk, log_subscribe
+
+        self._loop = asyncio.get_running_loop()
+        log_subscribe(_mavsdk_log)
+        if self.cfg.active:
+            config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        else:
+            # No heartbeats of our own: even if a byte escaped, it would not pose as a GCS.
+            config = Configuration.create_manual(245, 190, False)
+        self.mavsdk = Mavsdk(config)
+        self.mavsdk.subscribe_on_new_system(
+            lambda _ud: self._loop.call_soon_threadsafe(self._scan_systems))
+        if self.cfg.active:
+            for url in self.cfg.mavlink:
+                try:
+                    self.mavsdk.add_any_connection_with_handle(url)
+                except Exception as e:
+                    raise ServiceError(f"MAVSDK cannot open {url}: {e}") from e
+            return
+        self.mavsdk.add_any_connection_with_handle("raw://")
+        self.mavsdk.subscribe_raw_bytes_to_be_sent(self._on_outgoing)
+        for link in self.links:
+            await self._open(link)
+
+    async def _open(self, link: Link) -> None:
+        if link.scheme == "udp":
+            try:
+                transport, _ = await self._loop.create_datagram_endpoint(
+                    lambda: _UdpReceiver(self, f"{link.host}:{link.port}"),
+                    local_addr=(link.host, link.port))
+            except OSError as e:
+                raise ServiceError(f"cannot listen for MAVLink on udp {link.host}:{link.port}: {e}") from e
+            self._transports.append(transport)
+            log.info("listening for MAVLink on udp %s:%d (receive only)", link.host, link.port)
+        elif link.scheme == "tcp":
+            self._tasks.append(asyncio.create_task(self._tcp_reader(link)))
+        else:
+            thread = threading.Thread(target=self._serial_reader, args=(link,), daemon=True,
+                                      name=f"serial {link.device}")
+            thread.start()
+
+    async def _tcp_reader(self, link: Link) -> None:
+        name, backoff = f"tcp:{link.host}:{link.port}", 0.5
+        while True:
+            try:
+                reader, writer = await asyncio.open_connection(link.host, link.port)
+            except OSError as e:
+                log.debug("%s: %s; retrying in %.1f s", name, e, backoff)
+                await asyncio.sleep(backoff)
+                backoff = min(backoff * 2, 10.0)
+                continue
+            log.info("reading MAVLink from %s (receive only)", name)
+            backoff, tail = 0.5, b""
+            try:
+                while data := await reader.read(65536):
+                    tail = self.feed(tail + data, name, stream=True)
+            except OSError as e:
+                log.warning("%s: %s", name, e)
+            finally:
+                writer.close()
+
+    def _serial_reader(self, link: Link) -> None:
+        import termios
+
+        try:
+            fd = os.open(link.device, os.O_RDONLY | os.O_NOCTTY)
+            attrs = termios.tcgetattr(fd)
+            speed = getattr(termios, f"B{link.baud}")
+            attrs[4] = attrs[5] = speed
+            attrs[3] = 0  # raw: no echo, no canonical mode
+            termios.tcsetattr(fd, termios.TCSANOW, attrs)
+        except (OSError, AttributeError, termios.error) as e:
+            log.error("cannot open serial %s at %d baud: %s", link.device, link.baud, e)
+            return
+        tail, name = b"", f"serial:{link.device}"
+        while not self._threads_stop.is_set():
+            try:
+                data = os.read(fd, 4096)
+            except OSError as e:
+                log.error("%s: %s", name, e)
+                break
+            if data:
+                tail = self.feed(tail + data, name, stream=True, threadsafe=True)
+        os.close(fd)
+
+    async def stop(self) -> None:
+        self._threads_stop.set()
+        for t in self._tasks:
+            t.cancel()
+        for tr in self._transports:
+            tr.close()
+        if self.mavsdk is not None:
+            from mavsdk import log_unsubscribe
+
+            for system, tap in self._taps.values():
+                tap.destroy()
+            self._taps.clear()
+            self.mavsdk.destroy()
+            log_unsubscribe()
+            self.mavsdk = None
+
+    # ---- bytes in --------------------------------------------------------------------
+    def feed(self, data: bytes, source: str, stream: bool = False, threadsafe: bool = False) -> bytes:
+        """Check frames of ``data`` from ``source`` and pass the accepted ones to MAVSDK.
+
+        Returns the incomplete tail (for stream links, to prepend to the next read)."""
+        if threadsafe:
+            self._loop.call_soon_threadsafe(self.feed, data, source, stream)
+            return b""
+        frames, tail, garbage = split_frames(data)
+        stats = self.stats
+        stats["bytes_received"] += len(data)
+        if garbage:
+            stats["garbage_bytes"] += garbage
+        if not stream and tail:
+            stats["truncated_frames"] += 1
+            tail = b""
+        accepted = []
+        now = time.monotonic()
+        for frame in frames:
+            sid = frame.system_id
+            if sid not in self._tracked and not self._admit(frame):
+                continue
+            owner = self._owner.get(sid)
+            if owner is not None and owner[0] != source and now - owner[1] < SOURCE_HANDOVER_S:
+                stats["conflict_frames"] += 1
+                claimants = self.conflicts.setdefault(sid, {owner[0]})
+                if source not in claimants:
+                    claimants.add(source)
+                    log.warning("system id %d claimed by two sources: %s", sid, ", ".join(sorted(claimants)))
+                continue
+            self._owner[sid] = (source, now)
+            accepted.append(frame.data)
+        stats["frames"] += len(accepted)
+        if accepted and self.mavsdk is not None:
+            self.mavsdk.pass_received_raw_bytes(b"".join(accepted))
+        return tail
+
+    def _admit(self, frame) -> bool:
+        """Whether a frame of a not yet tracked system id starts tracking it."""
+        sid = frame.system_id
+        if self._allowed and sid not in self._allowed:
+            return self._unknown(sid)
+        if not crc_ok(frame):
+            self.stats["bad_crc_new_id"] += 1
+            return False
+        if len(self._tracked) >= self.cfg.max_vehicles:
+            return self._unknown(sid)
+        self._tracked.add(sid)
+        return True
+
+    def _unknown(self, sid: int) -> bool:
+        self.stats["unknown_id_frames"] += 1
+        if sid in self.unknown_ids or len(self.unknown_ids) < MAX_UNKNOWN_IDS_REPORTED:
+            if sid not in self.unknown_ids:
+                log.warning("ignoring MAVLink system id %d (not allowed or over max_vehicles)", sid)
+            self.unknown_ids[sid] = self.unknown_ids.get(sid, 0) + 1
+        return False
+
+    def _on_outgoing(self, data: bytes) -> None:
+        # MAVSDK's heartbeats, pings and requests: a passive monitor drops them all.
+        self.stats["outgoing_dropped_bytes"] += len(data)
+
+    # ---- systems ---------------------------------------------------------------------
+    def _scan_systems(self) -> None:
+        from mavsdk.plugins.mavlink_direct import MavlinkDirect
+
+        if self.mavsdk is None:
+            return
+        for system in self.mavsdk.get_systems():
+            sid = system.get_system_id()
+            if sid in self._taps:
+                continue
+            inbox = self._on_system(sid)
+            if inbox is None:
+                self._taps[sid] = (system, _NoTap())
+                continue
+            tap = MavlinkDirect(system)
+            offer = inbox.offer
+            clock = time.time
+
+            def on_message(msg, _ud, offer=offer, clock=clock):
+                offer((clock(), msg.component_id, msg.message_name, msg.fields_json))
+
+            for name in MESSAGES:
+                tap.subscribe_message(name, on_message)
+            self._taps[sid] = (system, tap)
+
+    def report(self) -> dict:
+        out = dict(self.stats)
+        out["tracked_system_ids"] = len(self._tracked)
+        out["unknown_system_ids"] = dict(sorted(self.unknown_ids.items()))
+        out["conflicting_system_ids"] = {k: sorted(v) for k, v in self.conflicts.items()}
+        return out
+
+
+class _NoTap:
+    def destroy(self) -> None:
+        pass
+
+
+def _mavsdk_log(level, message: str, file, line) -> bool:
+    log.log({0: logging.DEBUG, 1: logging.DEBUG, 2: logging.INFO}.get(int(level), logging.WARNING),
+            "mavsdk: %s", message)
+    return True  # keep MAVSDK from printing to stderr itself

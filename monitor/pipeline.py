@@ -1,0 +1,143 @@
+"""One vehicle's numeric pipeline: preprocess → state → predict → envelope → geofence.
+
+In: ``TelemetrySample`` (range-checked by ``monitor.convert``). Out: a ``StepResult`` per
+accepted update: the cleaned sample, the recognised state, the prediction with its
+calibrated envelope (geodetic, for the bus and the database), the local-frame path, and
+the alerts raised, updated or cleared. Synchronous and free of I/O, so ``run``, ``replay``,
+training and evaluation all execute exactly the same code.
+
+A stage that raises on one vehicle's data is counted (``stage_error:<stage>``) and that
+vehicle's window restarts; it never stops the service or the other vehicles.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import registry
+from .config import Config
+from .envelope import Envelope
+from .errors import MonitorError, TelemetryRejected
+from .geo import LocalFrame
+from .messages import Alert, Prediction, StateEstimate, TelemetrySample
+from .preprocess import StreamingPreprocessor
+from .protocols import PredictedPath
+from .track import COL, Track
+
+log = logging.getLogger("uavmon.pipeline")
+
+#: Rows a track needs before the predictors are asked anything.
+MIN_ROWS = 3
+TRACK_CAPACITY = 600
+
+
+@dataclass(frozen=True, slots=True)
+class StepResult:
+    clean: TelemetrySample
+    state: StateEstimate
+    prediction: Prediction | None
+    path: PredictedPath | None
+    radii_m: np.ndarray | None
+    alerts: tuple[Alert, ...]
+
+
+class VehiclePipeline:
+    """All per-vehicle state of the numeric core. ``process`` one sample at a time."""
+
+    def __init__(self, vehicle_id: int, cfg: Config, fences: list | None = None):
+        p = cfg.pipeline
+        self.vehicle_id = vehicle_id
+        self.cfg = cfg
+        self.track = Track(TRACK_CAPACITY)
+        self.frame: LocalFrame | None = None
+        self.preprocessor = StreamingPreprocessor(**p.options.get("preprocess", {}))
+        self.classifier = registry.create("uavmon.classifiers", p.classifier, p.options.get(p.classifier))
+        self.predictor = registry.create("uavmon.predictors", p.predictor, p.options.get(p.predictor))
+        self.model_name = getattr(self.predictor, "name", p.predictor)
+        self.envelope = Envelope.load(self.model_name, p.probability)
+        self.horizons_s = np.asarray(p.horizons_s, dtype=float)
+        self.fences = list(fences or [])
+        self._geofence = None
+        self.counts: collections.Counter = collections.Counter()
+
+    @property
+    def summary(self) -> dict[str, int]:
+        """What was rejected, repaired or failed so far, by reason (the flight's summary)."""
+        out = dict(self.counts)
+        for k, v in getattr(self.preprocessor, "counts", {}).items():
+            out[k] = out.get(k, 0) + int(v)
+        return out
+
+    def _geofence_monitor(self):
+        if self._geofence is None and self.fences:
+            from alerts.rules import GeofenceMonitor
+
+            self._geofence = GeofenceMonitor(self.vehicle_id, self.fences, self.cfg.alerts, self.cfg.geofence)
+        return self._geofence
+
+    def process(self, sample: TelemetrySample) -> StepResult | None:
+        if self.frame is None:
+            self.frame = LocalFrame(sample.lat_deg, sample.lon_deg, sample.alt_m)
+        try:
+            added = self.preprocessor.update(sample, self.frame, self.track)
+        except TelemetryRejected as e:
+            self.counts[e.reason] += 1
+            return None
+        if not added or len(self.track) < MIN_ROWS:
+            return None
+        try:
+            return self._step(sample)
+        except MonitorError:
+            raise
+        except Exception as e:  # one vehicle's numbers must never stop the service
+            self.counts[f"stage_error:{type(e).__name__}"] += 1
+            if self.counts[f"stage_error:{type(e).__name__}"] == 1:
+                log.exception("vehicle %d: pipeline stage failed; window restarted", self.vehicle_id)
+            self.track.reset()
+            return None
+
+    def _step(self, sample: TelemetrySample) -> StepResult:
+        track, frame = self.track, self.frame
+        row = track.data[-1]
+        t = float(row[COL["t_s"]])
+        clean = self._clean_sample(row, sample)
+        state_name, confidence = self.classifier.classify(track)
+        state = StateEstimate(self.vehicle_id, t, state_name, float(confidence))
+        path = self.predictor.predict(track, state_name, self.horizons_s)
+        radii = np.asarray(self.envelope.radii(path, state_name, track), dtype=float)
+        normals = np.asarray(self.envelope.normals(track, path), dtype=float)
+        lat, lon, alt = frame.to_geodetic(path.centres_enu_m[:, 0], path.centres_enu_m[:, 1],
+                                          path.centres_enu_m[:, 2])
+        prediction = Prediction(
+            vehicle_id=self.vehicle_id, t_s=t, model=self.model_name, state=state_name,
+            horizons_s=tuple(float(h) for h in path.horizons_s),
+            lat_deg=tuple(np.round(lat, 8).tolist()), lon_deg=tuple(np.round(lon, 8).tolist()),
+            alt_m=tuple(np.round(alt, 2).tolist()), radii_m=tuple(np.round(radii, 2).tolist()),
+            normals_enu=tuple(tuple(n) for n in np.round(normals, 4).tolist()),
+            probability=self.cfg.pipeline.probability,
+        )
+        alerts: tuple[Alert, ...] = ()
+        gm = self._geofence_monitor()
+        if gm is not None:
+            alerts = tuple(gm.update(t, frame, row[1:4].copy(), path, radii, clean))
+        return StepResult(clean, state, prediction, path, radii, alerts)
+
+    def _clean_sample(self, row: np.ndarray, raw: TelemetrySample) -> TelemetrySample:
+        lat, lon, alt = self.frame.to_geodetic(row[COL["e_m"]], row[COL["n_m"]], row[COL["u_m"]])
+        return TelemetrySample(
+            vehicle_id=self.vehicle_id, t_s=float(row[COL["t_s"]]),
+            lat_deg=float(lat), lon_deg=float(lon), alt_m=float(alt),
+            vn_m_s=float(row[COL["vn_m_s"]]), ve_m_s=float(row[COL["ve_m_s"]]),
+            vd_m_s=-float(row[COL["vu_m_s"]]),
+            roll_rad=float(row[COL["roll_rad"]]), pitch_rad=float(row[COL["pitch_rad"]]),
+            yaw_rad=float(row[COL["yaw_rad"]]), press_hpa=float(row[COL["press_hpa"]]),
+            gyro_x_rad_s=float(row[COL["gyro_x_rad_s"]]), gyro_y_rad_s=float(row[COL["gyro_y_rad_s"]]),
+            gyro_z_rad_s=float(row[COL["gyro_z_rad_s"]]),
+            acc_x_m_s2=float(row[COL["acc_x_m_s2"]]), acc_y_m_s2=float(row[COL["acc_y_m_s2"]]),
+            acc_z_m_s2=float(row[COL["acc_z_m_s2"]]),
+            time_boot_s=raw.time_boot_s, received_t_s=raw.received_t_s,
+        )

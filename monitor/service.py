@@ -1,0 +1,274 @@
+"""``uavmon run``: the asyncio service around the numeric core.
+
+In: MAVLink through ``monitor.ingest`` (one MAVSDK instance, one ``Inbox`` per system).
+Out: every accepted update on the Zenoh bus (``monitor.bus``), in the history database
+(``monitor.store.StoreWriter``, the one batching writer thread) and, for alerts, through
+the configured sink plugins.
+
+One asyncio task per vehicle drains its inbox, converts at the boundary
+(``monitor.convert``) and runs its ``VehiclePipeline``; a watchdog marks vehicles lost
+after ``service.heartbeat_timeout_s`` without a heartbeat or a position, publishes their
+status and forgets their stale prediction. A vehicle that comes back continues the same
+flight record (its track window restarts after the gap). SIGTERM / SIGINT flush the
+database and exit.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import json
+import logging
+import signal
+import time
+from dataclasses import dataclass, field
+
+from . import registry
+from .bus import Bus
+from .config import Config
+from .convert import TelemetryFuser
+from .errors import MonitorError, TelemetryRejected
+from .ingest import Inbox, MavlinkIngest
+from .messages import VehicleStatus, encode
+from .pipeline import StepResult, VehiclePipeline
+from .protocols import SinkContext
+from .store import StoreWriter
+
+log = logging.getLogger("uavmon.service")
+
+MAV_TYPE_GCS = 6
+MAV_AUTOPILOT_INVALID = 8
+#: Component ids of autopilots (MAV_COMP_ID_AUTOPILOT1); radios, gimbals, cameras are not vehicles.
+AUTOPILOT_COMPONENTS = frozenset({1})
+LATENCY_WINDOW = 4096
+
+
+class _AlertStore:
+    """What the database sink sees as ``context.store``: the writer, with flight ids."""
+
+    def __init__(self, writer: StoreWriter, flights: dict[int, int]):
+        self._writer, self._flights = writer, flights
+
+    def add_alert(self, alert, flight_id: int | None = None) -> None:
+        self._writer.call("add_alert", alert, flight_id or self._flights.get(alert.vehicle_id))
+
+
+@dataclass
+class Vehicle:
+    system_id: int
+    inbox: Inbox
+    fuser: TelemetryFuser
+    pipeline: VehiclePipeline | None = None
+    flight_id: int | None = None
+    is_vehicle: bool | None = None  # None until its autopilot's HEARTBEAT arrives
+    online: bool = False
+    last_seen_s: float = 0.0
+    counts: collections.Counter = field(default_factory=collections.Counter)
+    task: asyncio.Task | None = None
+
+
+class Service:
+    def __init__(self, cfg: Config, fences: list | None = None,
+                 fences_per_vehicle: dict[int, list] | None = None):
+        self.cfg = cfg
+        self.fences = list(fences or [])
+        self.fences_per_vehicle = fences_per_vehicle or {}
+        self.vehicles: dict[int, Vehicle] = {}
+        self.flights: dict[int, int] = {}
+        self.latencies_s: collections.deque = collections.deque(maxlen=LATENCY_WINDOW)
+        self.processed = 0
+        self.started = asyncio.Event()
+        self._stop = asyncio.Event()
+        # Fail on a bad plugin name now, with one line, rather than at the first vehicle.
+        for group, name in (("uavmon.classifiers", cfg.pipeline.classifier),
+                            ("uavmon.predictors", cfg.pipeline.predictor)):
+            registry.load(group, name)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    # ---- start-up and shutdown -------------------------------------------------------
+    async def run(self) -> None:
+        loop = asyncio.get_running_loop()
+        self._loop = loop
+        self.bus = Bus(self.cfg.zenoh)
+        self.writer = None
+        if self.cfg.database.path:
+            self.writer = StoreWriter(self.cfg.database.path, self.cfg.database.batch_size,
+                                      self.cfg.database.flush_interval_s)
+            self.writer.start()
+        context = SinkContext(publish=self.bus.publish,
+                              store=_AlertStore(self.writer, self.flights) if self.writer else None,
+                              logger=logging.getLogger("uavmon.alerts"))
+        self.sinks = [registry.load("uavmon.sinks", name)(context) for name in self.cfg.alerts.sinks]
+        self.ingest = MavlinkIngest(self.cfg.service, self._on_system)
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                loop.add_signal_handler(sig, self._stop.set)
+            except (NotImplementedError, RuntimeError):  # not the main thread
+                pass
+        try:
+            await self.ingest.start()
+            watchdog = asyncio.create_task(self._watchdog())
+            self.started.set()
+            log.info("uavmon running: mavlink %s, zenoh %s %s, db %s", list(self.cfg.service.mavlink),
+                     self.cfg.zenoh.mode, list(self.cfg.zenoh.listen) or list(self.cfg.zenoh.connect),
+                     self.cfg.database.path or "(none)")
+            await self._stop.wait()
+            watchdog.cancel()
+        finally:
+            await self._shutdown()
+
+    async def _shutdown(self) -> None:
+        await self.ingest.stop()
+        now = time.time()
+        for v in self.vehicles.values():
+            if v.task:
+                v.task.cancel()
+            if v.flight_id is not None and self.writer:
+                self.writer.call("set_summary", v.flight_id, self._summary(v))
+                self.writer.call("end_flight", v.flight_id, v.last_seen_s or now)
+        if self.writer:
+            await asyncio.to_thread(self.writer.stop, 4.0)
+        self.bus.close()
+        log.info("uavmon stopped: %d updates processed", self.processed)
+
+    # ---- vehicles --------------------------------------------------------------------
+    def _on_system(self, system_id: int) -> Inbox | None:
+        if system_id in self.vehicles:
+            return self.vehicles[system_id].inbox
+        inbox = Inbox(self._loop, self.cfg.service.queue_size)
+        v = Vehicle(system_id, inbox, TelemetryFuser(system_id))
+        v.task = asyncio.create_task(self._vehicle_task(v), name=f"vehicle {system_id}")
+        self.vehicles[system_id] = v
+        return inbox
+
+    def _become_vehicle(self, v: Vehicle, t_s: float) -> None:
+        v.is_vehicle = True
+        fences = self.fences + self.fences_per_vehicle.get(v.system_id, [])
+        v.pipeline = VehiclePipeline(v.system_id, self.cfg, fences)
+        if self.writer:
+            v.flight_id = self.writer.open_flight(v.system_id, "live", t_s).result(timeout=5.0)
+            self.flights[v.system_id] = v.flight_id
+        log.info("vehicle %d discovered (flight %s)", v.system_id, v.flight_id)
+
+    async def _vehicle_task(self, v: Vehicle) -> None:
+        while True:
+            items = await v.inbox.drain()
+            try:
+                self._handle(v, items)
+            except MonitorError as e:
+                v.counts["error"] += 1
+                log.warning("vehicle %d: %s", v.system_id, e)
+            except Exception:  # never let one vehicle's data end its task
+                v.counts["error"] += 1
+                log.exception("vehicle %d: unexpected error", v.system_id)
+
+    def _handle(self, v: Vehicle, items: list) -> None:
+        for t_s, component_id, name, fields_json in items:
+            if component_id not in AUTOPILOT_COMPONENTS:
+                v.counts["non_autopilot_component"] += 1
+                continue
+            try:
+                fields = json.loads(fields_json)
+            except ValueError:
+                v.counts["bad_json"] += 1
+                continue
+            if name == "HEARTBEAT":
+                if fields.get("autopilot") == MAV_AUTOPILOT_INVALID or fields.get("type") == MAV_TYPE_GCS:
+                    if v.is_vehicle is None:
+                        v.is_vehicle = False
+                    continue
+                if not v.is_vehicle:
+                    self._become_vehicle(v, t_s)
+                self._seen(v, t_s)
+                continue
+            if not v.is_vehicle:
+                v.counts["before_heartbeat"] += 1
+                continue
+            try:
+                sample = v.fuser.update(name, fields, t_s)
+            except TelemetryRejected as e:
+                v.counts[e.reason] += 1
+                continue
+            if sample is None:
+                continue
+            self._seen(v, t_s)
+            result = v.pipeline.process(sample)
+            if result is not None:
+                self._publish(v, result, t_s)
+
+    def _seen(self, v: Vehicle, t_s: float) -> None:
+        v.last_seen_s = t_s
+        if not v.online:
+            v.online = True
+            self._publish_status(v)
+
+    def _publish(self, v: Vehicle, r: StepResult, received_t_s: float) -> None:
+        bus, vid = self.bus, v.system_id
+        bus.publish("telemetry", encode(r.clean), vid)
+        bus.publish("state", encode(r.state), vid)
+        if r.prediction is not None:
+            bus.publish("prediction", encode(r.prediction), vid)
+        for alert in r.alerts:
+            for sink in self.sinks:
+                sink.emit(alert)
+        self.latencies_s.append(time.time() - received_t_s)
+        self.processed += 1
+        if self.writer and v.flight_id is not None:
+            w, fid = self.writer, v.flight_id
+            w.call("add_telemetry", fid, r.clean)
+            w.call("add_state", fid, r.state)
+            if r.prediction is not None:
+                w.call("add_prediction", fid, r.prediction, self.cfg.pipeline.stored_horizons_s)
+
+    # ---- liveness --------------------------------------------------------------------
+    def _summary(self, v: Vehicle) -> dict[str, int]:
+        out = dict(v.counts)
+        if v.pipeline is not None:
+            for k, n in v.pipeline.summary.items():
+                out[k] = out.get(k, 0) + n
+        out["inbox_dropped"] = v.inbox.dropped
+        return out
+
+    def _publish_status(self, v: Vehicle) -> None:
+        status = VehicleStatus(v.system_id, time.time(), "online" if v.online else "lost",
+                               v.flight_id or 0, self._summary(v))
+        self.bus.publish("status", encode(status), v.system_id)
+
+    async def _watchdog(self) -> None:
+        timeout = self.cfg.service.heartbeat_timeout_s
+        interval = min(self.cfg.service.status_interval_s, timeout / 4)
+        last_status = 0.0
+        while True:
+            await asyncio.sleep(interval)
+            now = time.time()
+            periodic = now - last_status >= self.cfg.service.status_interval_s
+            if periodic:
+                last_status = now
+            for v in list(self.vehicles.values()):
+                if not v.is_vehicle:
+                    continue
+                if v.online and now - v.last_seen_s > timeout:
+                    v.online = False
+                    self.bus.forget(v.system_id, "prediction")
+                    log.warning("vehicle %d lost (silent for %.1f s)", v.system_id, now - v.last_seen_s)
+                    self._publish_status(v)
+                    if self.writer and v.flight_id is not None:
+                        self.writer.call("end_flight", v.flight_id, v.last_seen_s)
+                        self.writer.call("set_summary", v.flight_id, self._summary(v))
+                elif periodic:
+                    self._publish_status(v)
+
+    def report(self) -> dict:
+        lat = sorted(self.latencies_s)
+        pct = (lambda q: lat[min(len(lat) - 1, int(q * len(lat)))] if lat else float("nan"))
+        return {
+            "vehicles": sorted(k for k, v in self.vehicles.items() if v.is_vehicle),
+            "processed": self.processed,
+            "latency_p50_ms": 1e3 * pct(0.5), "latency_p99_ms": 1e3 * pct(0.99),
+            "ingest": self.ingest.report(),
+            "per_vehicle": {k: self._summary(v) for k, v in self.vehicles.items()},
+            "store": {"dropped": getattr(self.writer, "dropped", 0),
+                      "errors": getattr(self.writer, "errors", 0)} if self.writer else {},
+        }

@@ -1,0 +1,62 @@
+"""The console script: every command listed, and bad input is one line with exit code 2."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from monitor.cli import COMMANDS
+
+
+def uavmon(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "monitor.cli", *args], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def test_help_lists_every_command():
+    out = uavmon("--help").stdout
+    for name in COMMANDS:
+        assert name in out
+
+
+@pytest.mark.parametrize("name", [n for n, e in COMMANDS.items() if isinstance(e, tuple)] +
+                         [f"{n} {s}" for n, e in COMMANDS.items() if isinstance(e, dict) for s in e])
+def test_every_command_has_help(name):
+    r = uavmon(*name.split(), "--help")
+    assert r.returncode == 0, r.stderr
+    assert "usage:" in r.stdout
+
+
+def _one_line_error(r: subprocess.CompletedProcess, *needles: str) -> None:
+    assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
+    lines = [l for l in r.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1, r.stderr
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+
+
+def test_unknown_option():
+    _one_line_error(uavmon("run", "--bogus"), "unrecognized arguments: --bogus")
+
+
+def test_broken_config(tmp_path):
+    cfg = tmp_path / "broken.toml"
+    cfg.write_text("[service]\nheartbeat_timeout_s = 'soon'\n")
+    _one_line_error(uavmon("run", "--config", str(cfg)), str(cfg), "heartbeat_timeout_s")
+
+
+def test_missing_log(tmp_path):
+    _one_line_error(uavmon("replay", str(tmp_path / "nope.tlog"), "--db", str(tmp_path / "x.db")),
+                    "nope.tlog")
+
+
+def test_not_a_log(tmp_path):
+    junk = tmp_path / "junk.tlog"
+    junk.write_bytes(b"this is not a flight log at all\n" * 50)
+    _one_line_error(uavmon("replay", str(junk), "--db", str(tmp_path / "x.db")), "junk.tlog")
+
+
+def test_bad_mavlink_url():
+    _one_line_error(uavmon("run", "--mavlink", "carrier-pigeon://x", "--duration", "1"), "--mavlink")

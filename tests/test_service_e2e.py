@@ -1,0 +1,156 @@
+"""The whole path with real parts: simulator → UDP → MAVSDK → pipeline → Zenoh + SQLite.
+
+The service runs as a real ``uavmon run`` process; the test is an operator with its own
+Zenoh session on loopback.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+import zenoh
+
+from monitor.sim import SimSpec, send_udp
+
+from .conftest import free_port
+
+pytestmark = pytest.mark.integration
+
+
+def zenoh_client(port: int) -> zenoh.Session:
+    zc = zenoh.Config()
+    zc.insert_json5("mode", '"client"')
+    zc.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    zc.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(zc)
+
+
+class Collector:
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.samples: list[tuple[str, dict, float]] = []
+
+    def __call__(self, sample):
+        payload = json.loads(bytes(sample.payload.to_bytes()))
+        with self.lock:
+            self.samples.append((str(sample.key_expr), payload, time.time()))
+
+    def of(self, suffix: str) -> list[dict]:
+        with self.lock:
+            return [p for k, p, _ in self.samples if k.endswith("/" + suffix)]
+
+
+def start_service(udp: int, zport: int, db: str, *extra: str) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "monitor.cli", "run", "--mavlink", f"udpin://127.0.0.1:{udp}",
+           "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--db", db, *extra]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def wait_listening(proc: subprocess.Popen, zport: int, timeout: float = 20.0) -> zenoh.Session:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(f"service exited early:\n{proc.stdout.read()}")
+        try:
+            return zenoh_client(zport)
+        except Exception:
+            time.sleep(0.2)
+    raise AssertionError("service never listened on Zenoh")
+
+
+def stop_service(proc: subprocess.Popen) -> tuple[int, float, str]:
+    t0 = time.time()
+    proc.send_signal(signal.SIGTERM)
+    try:
+        out, _ = proc.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return proc.returncode, time.time() - t0, out
+
+
+def test_three_vehicles_end_to_end(tmp_path, udp_port):
+    zport, db = free_port(2), str(tmp_path / "live.db")
+    report = tmp_path / "report.json"
+    proc = start_service(udp_port, zport, db, "--report", str(report))
+    session = wait_listening(proc, zport)
+    got = Collector()
+    sub = session.declare_subscriber("uavmon/vehicle/*/prediction", got)
+    status = Collector()
+    sub2 = session.declare_subscriber("uavmon/vehicle/*/status", status)
+    time.sleep(0.5)
+    spec = SimSpec(vehicles=3, seed=11, duration_s=14.0)
+    stats = send_udp(spec, "127.0.0.1", udp_port, speed=1.0)
+
+    # Passive: the simulator received not one byte from the service.
+    assert stats["bytes_received"] == 0 and stats["packets_received"] == 0
+
+    preds = got.of("prediction")
+    by_vehicle = {}
+    for p in preds:
+        by_vehicle.setdefault(p["vehicle_id"], []).append(p)
+    assert sorted(by_vehicle) == [1, 2, 3]
+    for vid, ps in by_vehicle.items():
+        # Every position update (10 Hz over ~14 s, minus start-up) gave a prediction.
+        assert len(ps) > 80, (vid, len(ps))
+        p = ps[-1]
+        assert p["schema_version"] == 1 and isinstance(p["t"], float)
+        assert 5.0 in p["horizons_s"] and len(p["radii_m"]) == len(p["horizons_s"])
+        assert len(p["normals_enu"]) == len(p["horizons_s"])
+
+    # ``latest`` answers from another session.
+    replies = list(session.get("uavmon/vehicle/2/latest", timeout=5.0))
+    assert replies and replies[0].ok is not None
+    latest = json.loads(bytes(replies[0].ok.payload.to_bytes()))
+    assert latest["vehicle_id"] == 2 and latest["prediction"]["vehicle_id"] == 2
+    assert latest["state"]["state"] in ("climb", "level", "circle", "turn", "descent")
+    assert any(s["status"] == "online" for s in status.of("status"))
+
+    code, took, out = stop_service(proc)
+    sub.undeclare(), sub2.undeclare(), session.close()
+    assert code == 0, out
+    assert took < 5.0, f"SIGTERM took {took:.1f} s"
+
+    # The same rows are in the database: every published prediction, one row per stored horizon.
+    con = sqlite3.connect(db)
+    rows = con.execute("SELECT vehicle_id, t, horizon_s FROM predictions").fetchall()
+    stored = {(v, round(t, 6)) for v, t, h in rows if h == 5.0}
+    published = {(p["vehicle_id"], round(p["t"], 6)) for p in preds}
+    assert published <= stored and len(stored - published) <= 3
+    assert {h for _, _, h in rows} >= {1.0, 3.0, 5.0}
+    for table in ("telemetry", "states"):
+        vids = {v for (v,) in con.execute(f"SELECT DISTINCT vehicle_id FROM {table}")}
+        assert vids == {1, 2, 3}, table
+    assert con.execute("SELECT count(*) FROM flights").fetchone()[0] == 3
+    assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    figures = json.loads(report.read_text())
+    print(f"\nreceipt-to-publish latency p50 {figures['latency_p50_ms']:.2f} ms, "
+          f"p99 {figures['latency_p99_ms']:.2f} ms over {figures['processed']} updates; "
+          f"SIGTERM to exit {took:.2f} s")
+
+
+def test_bad_fields_are_rejected_counted_and_service_keeps_serving(tmp_path, udp_port):
+    zport, db = free_port(2), str(tmp_path / "bad.db")
+    report = tmp_path / "report.json"
+    proc = start_service(udp_port, zport, db, "--report", str(report))
+    session = wait_listening(proc, zport)
+    got = Collector()
+    sub = session.declare_subscriber("uavmon/vehicle/*/prediction", got)
+    time.sleep(0.5)
+    send_udp(SimSpec(vehicles=2, seed=5, duration_s=8.0, bad_field_rate=0.1), "127.0.0.1", udp_port,
+             speed=2.0)
+    code, _, out = stop_service(proc)
+    sub.undeclare(), session.close()
+    assert code == 0, out
+    assert {p["vehicle_id"] for p in got.of("prediction")} == {1, 2}
+    per_vehicle = json.loads(report.read_text())["per_vehicle"]
+    rejected = sum(n for counts in per_vehicle.values() for k, n in counts.items()
+                   if k in ("non_finite", "out_of_range", "bad_field"))
+    assert rejected > 0, per_vehicle
