@@ -56,7 +56,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from shapely.geometry import LinearRing, MultiPolygon, Point, Polygon
+from shapely.geometry import LinearRing, MultiPoint, MultiPolygon, Point, Polygon
 from shapely.validation import explain_validity
 
 from monitor.errors import FenceError
@@ -333,10 +333,10 @@ def _check_polygons(parts: tuple[tuple[Ring, ...], ...], at: str) -> None:
         for j, ring in enumerate(rings):
             pts = _ring_enu(ring, frame)
             lr = LinearRing(pts)
+            if MultiPoint(pts).convex_hull.area <= 1e-6:
+                raise FenceError(f"{at}: {label} ring {j} has no area (collinear vertices)")
             if not lr.is_simple:
                 raise FenceError(f"{at}: {label} ring {j} intersects itself")
-            if Polygon(lr).area <= 1e-6:
-                raise FenceError(f"{at}: {label} ring {j} has no area (collinear vertices)")
             xy.append(pts)
         poly = Polygon(xy[0], xy[1:])
         if not poly.is_valid:
@@ -460,15 +460,30 @@ def describe(fences: list[Fence], frame: LocalFrame | None = None) -> str:
 # --------------------------------------------------------------------------- geometry
 
 
+def scene_columns(fences: list[Fence], min_alt_m: float = NAN,
+                  max_alt_m: float = NAN) -> list[tuple[int, str, str]]:
+    """The column layout of a ``Scene``: ``(index in fences or -1, name, kind)`` for the
+    polygon fences, then the circle fences (each in the order given), then the global
+    altitude limits ``"min altitude"`` / ``"max altitude"`` (kind ``"altitude"``) when set."""
+    cols = [(i, f.name, f.kind) for i, f in enumerate(fences) if f.shape == "polygon"]
+    cols += [(i, f.name, f.kind) for i, f in enumerate(fences) if f.shape == "circle"]
+    if math.isfinite(min_alt_m):
+        cols.append((-1, "min altitude", "altitude"))
+    if math.isfinite(max_alt_m):
+        cols.append((-1, "max altitude", "altitude"))
+    return cols
+
+
 class _Edges:
     """The edges of some polygon fences, grouped by fence, as flat arrays for reduceat."""
 
-    __slots__ = ("cols", "ax", "ay", "dx", "dy", "inv_len2", "slope_x", "offsets")
+    __slots__ = ("cols", "ax", "ay", "by", "dx", "dy", "inv_len2", "slope_x", "offsets")
 
     def __init__(self, cols: np.ndarray, segs: list[np.ndarray]):
         self.cols = np.asarray(cols, dtype=np.intp)
         allseg = np.vstack(segs)
         self.ax, self.ay = allseg[:, 0].copy(), allseg[:, 1].copy()
+        self.by = allseg[:, 3].copy()
         self.dx, self.dy = allseg[:, 2] - allseg[:, 0], allseg[:, 3] - allseg[:, 1]
         len2 = self.dx ** 2 + self.dy ** 2
         self.inv_len2 = np.where(len2 > 0, 1.0 / np.where(len2 > 0, len2, 1.0), 0.0)
@@ -482,177 +497,209 @@ class _Edges:
         and either winding order work), the magnitude the distance to the nearest edge.
         """
         px, py = e[:, None], n[:, None]
-        wx, wy = px - self.ax, py - self.ay
-        t = np.clip((wx * self.dx + wy * self.dy) * self.inv_len2, 0.0, 1.0)
-        ex, ey = wx - t * self.dx, wy - t * self.dy
-        d2 = np.minimum.reduceat(ex * ex + ey * ey, self.offsets, axis=1)
-        # Half-open rule on y (an edge counts when it straddles the ray to +east), so a
-        # ray through a vertex is counted once.
-        straddle = (wy < 0) != (wy < self.dy)
-        crosses = straddle & (wx < wy * self.slope_x)
-        inside = np.add.reduceat(crosses, self.offsets, axis=1, dtype=np.intp) & 1
-        d = np.sqrt(d2)
-        return np.where(inside == 1, -d, d)
+        wx = px - self.ax
+        wy = py - self.ay
+        t = wx * self.dx
+        t += wy * self.dy
+        t *= self.inv_len2
+        np.maximum(t, 0.0, out=t)
+        np.minimum(t, 1.0, out=t)
+        ex = t * self.dx
+        np.subtract(wx, ex, out=ex)
+        t *= self.dy
+        np.subtract(wy, t, out=t)
+        ex *= ex
+        t *= t
+        ex += t
+        d = np.sqrt(np.minimum.reduceat(ex, self.offsets, axis=1))
+        # Crossing number with the half-open rule on y (an edge counts when it straddles
+        # the ray to +east), so a ray through a vertex is counted once; the straddle is
+        # decided on the stored coordinates, not on differences that could round.
+        straddle = (self.ay > py) ^ (self.by > py)
+        wy *= self.slope_x
+        crosses = wx < wy
+        crosses &= straddle
+        odd = np.logical_xor.reduceat(crosses, self.offsets, axis=1)
+        np.negative(d, out=d, where=odd)
+        return d
+
+
+class _Columns:
+    """Exact clearance of some columns of a scene (its narrow phase).
+
+    ``cols`` are scene column indices, grouped polygon, circle, altitude as in the scene.
+    """
+
+    def __init__(self, scene: "Scene", cols: np.ndarray):
+        self.cols = np.asarray(cols, dtype=np.intp)
+        polys = self.cols[self.cols < scene.n_poly]
+        circles = self.cols[(self.cols >= scene.n_poly) & (self.cols < scene.n_fences)]
+        alts = self.cols[self.cols >= scene.n_fences]
+        self.n_poly, self.n_circle = len(polys), len(circles)
+        self.n_fences = self.n_poly + self.n_circle
+        self.edges = _Edges(np.arange(len(polys)), [scene._poly_segs[i] for i in polys]) if len(polys) else None
+        ci = circles - scene.n_poly
+        self.circle_e, self.circle_n = scene._circle_e[ci], scene._circle_n[ci]
+        self.circle_r = scene._circle_r[ci]
+        fences = self.cols[:self.n_fences]
+        self.floor_u, self.ceil_u = scene.floor_u[fences], scene.ceil_u[fences]
+        self.sign = scene.sign[fences]
+        self.banded = np.flatnonzero(np.isfinite(self.floor_u) | np.isfinite(self.ceil_u))
+        self.all_banded = len(self.banded) == self.n_fences
+        ai = alts - scene.n_fences
+        self.alt_sign, self.alt_limit_u = scene._alt_sign[ai], scene._alt_limit_u[ai]
+
+    def horizontal(self, e: np.ndarray, n: np.ndarray, out: np.ndarray) -> None:
+        if self.edges is not None:
+            out[:, :self.n_poly] = self.edges.signed_distance(e, n)
+        if self.n_circle:
+            d = np.hypot(e[:, None] - self.circle_e, n[:, None] - self.circle_n)
+            d -= self.circle_r
+            out[:, self.n_poly:self.n_fences] = d
+
+    def clearance(self, p: np.ndarray) -> np.ndarray:
+        """(K, len(cols)) exact clearance of the points ``p`` (K, 3)."""
+        out = np.empty((p.shape[0], len(self.cols)))
+        e, n, u = p[:, 0], p[:, 1], p[:, 2:3]
+        self.horizontal(e, n, out)
+        if len(self.banded):
+            b = slice(None) if self.all_banded else self.banded
+            qh = out[:, :self.n_fences][:, b]
+            qv = np.maximum(self.floor_u[b] - u, u - self.ceil_u[b])
+            sd = np.hypot(np.maximum(qh, 0.0), np.maximum(qv, 0.0))
+            sd += np.minimum(np.maximum(qh, qv), 0.0)
+            out[:, :self.n_fences][:, b] = sd
+        if self.n_fences:
+            out[:, :self.n_fences] *= self.sign
+        if len(self.alt_sign):
+            out[:, self.n_fences:] = self.alt_sign * (u - self.alt_limit_u)
+        return out
 
 
 class Scene:
     """Fences (and the global altitude limits) projected on one vehicle's ``LocalFrame``.
 
     Built once per vehicle and frame (``project``); ``clearance`` is vectorised over points
-    and fences. Column ``j`` of every result is ``names[j]``: the fences in the order
-    given, then ``"min altitude"`` / ``"max altitude"`` when those limits are set.
+    and fences. Column ``j`` of every result is ``names[j]``, laid out by
+    ``scene_columns``: polygon fences, circle fences, then the altitude limits.
     """
 
     def __init__(self, frame: LocalFrame, fences: list[Fence], min_alt_m: float = NAN,
                  max_alt_m: float = NAN):
         self.frame = frame
-        self.names: list[str] = []
-        self.kinds: list[str] = []  # inclusion | exclusion | altitude
-        self.shapes: list[str] = []  # polygon | circle | min_alt | max_alt
+        layout = scene_columns(fences, min_alt_m, max_alt_m)
+        self.names: list[str] = [name for _, name, _ in layout]
+        self.kinds: list[str] = [kind for _, _, kind in layout]  # inclusion | exclusion | altitude
+        #: Index of each column's fence in the list given (-1 for an altitude limit).
+        self.order: list[int] = [i for i, _, _ in layout]
         floor_u, ceil_u, sign = [], [], []
-        poly_cols, poly_segs, bbox = [], [], []
-        circle_cols, circles = [], []
-        for j, f in enumerate(fences):
-            self.names.append(f.name)
-            self.kinds.append(f.kind)
-            self.shapes.append(f.shape)
+        poly_segs, circles, alt_sign, alt_limit = [], [], [], []
+        for i, _, kind in layout:
+            if i < 0:
+                continue
+            f = fences[i]
             floor_u.append(f.floor_up_m(frame))
             ceil_u.append(f.ceiling_up_m(frame))
-            sign.append(1.0 if f.kind == "exclusion" else -1.0)
+            sign.append(1.0 if kind == "exclusion" else -1.0)
             if f.shape == "circle":
                 e, n, _ = frame.to_enu(f.centre_deg[0], f.centre_deg[1], 0.0)
                 circles.append((float(e), float(n), f.radius_m))
-                circle_cols.append(j)
                 continue
             segs = []
             for rings in f.polygons_deg:
                 for ring in rings:
                     a = _ring_enu(ring, frame)
                     segs.append(np.hstack([a, np.roll(a, -1, axis=0)]))
-            seg = np.vstack(segs)
-            poly_cols.append(j)
-            poly_segs.append(seg)
-            bbox.append((seg[:, 0].min(), seg[:, 1].min(), seg[:, 0].max(), seg[:, 1].max()))
-        alt_cols, alt_sign, alt_limit = [], [], []
-        for limit, s, label in ((min_alt_m, 1.0, "min altitude"), (max_alt_m, -1.0, "max altitude")):
+            poly_segs.append(np.vstack(segs))
+        for limit, s in ((min_alt_m, 1.0), (max_alt_m, -1.0)):
             if math.isfinite(limit):
-                alt_cols.append(len(self.names))
-                self.names.append(label)
-                self.kinds.append("altitude")
-                self.shapes.append("min_alt" if s > 0 else "max_alt")
-                floor_u.append(-math.inf)
-                ceil_u.append(math.inf)
-                sign.append(1.0)
                 alt_sign.append(s)
                 alt_limit.append(limit - frame.alt0_m)
+        self.n_poly, self.n_circle, self.n_alt = len(poly_segs), len(circles), len(alt_sign)
+        self.n_fences = self.n_poly + self.n_circle
         self.floor_u = np.array(floor_u, dtype=float)
         self.ceil_u = np.array(ceil_u, dtype=float)
-        #: +1 exclusion (clearance = sd), -1 inclusion (clearance = -sd).
+        #: +1 exclusion (clearance = sd), -1 inclusion (clearance = -sd), per fence column.
         self.sign = np.array(sign, dtype=float)
-        self.poly_cols = np.array(poly_cols, dtype=np.intp)
         self._poly_segs = poly_segs
-        self._poly_bbox = np.array(bbox, dtype=float).reshape(-1, 4)
-        self._poly_exclusion = self.sign[self.poly_cols] > 0 if poly_cols else np.zeros(0, bool)
-        self._all_edges = _Edges(self.poly_cols, poly_segs) if poly_cols else None
-        self._edge_cache: dict[bytes, _Edges] = {}
-        self.circle_cols = np.array(circle_cols, dtype=np.intp)
         c = np.array(circles, dtype=float).reshape(-1, 3)
-        self._circle_e, self._circle_n, self._circle_r = c[:, 0], c[:, 1], c[:, 2]
-        self.alt_cols = np.array(alt_cols, dtype=np.intp)
+        self._circle_e, self._circle_n, self._circle_r = c[:, 0].copy(), c[:, 1].copy(), c[:, 2].copy()
         self._alt_sign = np.array(alt_sign, dtype=float)
         self._alt_limit_u = np.array(alt_limit, dtype=float)
+        self._all = _Columns(self, np.arange(self.size))
+        self._narrow: dict[bytes, _Columns] = {}
+        # Broad phase: per column, an exact clearance and where it was computed. The
+        # clearance is 1-Lipschitz, so any anchor bounds it everywhere: the anchors make
+        # ``clearance(..., reach_m)`` cheaper, never different in its verdicts.
+        self._anchor_pos = np.zeros((self.size, 3))
+        self._anchor_val = np.full(self.size, -np.inf)
 
     @property
     def size(self) -> int:
         return len(self.names)
 
-    def horizontal_signed_distance(self, e: np.ndarray, n: np.ndarray,
-                                   poly_edges: "_Edges | None" = None) -> np.ndarray:
-        """(K, F) signed horizontal distance to each fence's region (positive outside).
-
-        Altitude columns are −∞ (no horizontal extent). With ``poly_edges``, only those
-        polygon columns are computed; the other polygon columns are left NaN.
-        """
+    def horizontal_signed_distance(self, e: np.ndarray, n: np.ndarray) -> np.ndarray:
+        """(K, F) signed horizontal distance to each fence's region (positive outside);
+        altitude columns are −∞ (no horizontal extent)."""
         e = np.asarray(e, dtype=float).reshape(-1)
         n = np.asarray(n, dtype=float).reshape(-1)
         out = np.full((e.shape[0], self.size), -np.inf)
-        edges = self._all_edges if poly_edges is None else poly_edges
-        if edges is not None and len(self.poly_cols):
-            if poly_edges is not None:
-                out[:, self.poly_cols] = np.nan
-            if len(edges.cols):
-                out[:, edges.cols] = edges.signed_distance(e, n)
-        if len(self.circle_cols):
-            out[:, self.circle_cols] = (np.hypot(e[:, None] - self._circle_e, n[:, None] - self._circle_n)
-                                        - self._circle_r)
-        return out
-
-    def _combine(self, qh: np.ndarray, u: np.ndarray) -> np.ndarray:
-        qv = np.maximum(self.floor_u - u, u - self.ceil_u)
-        sd = np.hypot(np.maximum(qh, 0.0), np.maximum(qv, 0.0)) + np.minimum(np.maximum(qh, qv), 0.0)
-        out = self.sign * sd
-        if len(self.alt_cols):
-            out[:, self.alt_cols] = self._alt_sign * (u - self._alt_limit_u)
+        self._all.horizontal(e, n, out)
         return out
 
     def clearance(self, points_enu: np.ndarray, reach_m: float | None = None,
-                  force_cols: np.ndarray | None = None) -> np.ndarray:
+                  force: np.ndarray | None = None) -> np.ndarray:
         """(K, F) distance of each point to each fence's violating region (≤ 0: violating).
 
         The extrusion of the horizontal signed distance ``qh`` by the altitude band's
         ``qv``: ``sd = |(max(qh,0), max(qv,0))| + min(max(qh,qv), 0)``, exact, so a sphere
         of radius r at a point reaches the violating region iff its clearance is ≤ r.
 
-        With ``reach_m`` (the largest ``|p_k - p_0| + r_k`` of the caller, margins
-        included), exclusion polygons whose bounding box lies beyond ``reach_m`` of the
-        first point are not computed: clearance is 1-Lipschitz, so none of the points
-        can come within its radius of them; their columns hold the (lower-bound) bounding
-        box clearance of the first point minus its distance to each point. Columns in
-        ``force_cols`` are always computed exactly.
+        With ``reach_m`` (the caller's largest ``|p_k - p_0| + r_k``, margins included), a
+        broad phase first bounds each column's clearance at the first point from its last
+        exact value (the clearance is 1-Lipschitz); a column bounded above ``reach_m``
+        cannot come within any radius of the points and holds that bound minus each
+        point's distance from the first (a lower bound, > every radius); the others, and
+        those where ``force`` (bool, (F,)) is true, are computed exactly.
         """
         p = np.asarray(points_enu, dtype=float).reshape(-1, 3)
-        u = p[:, 2:3]
-        edges = None
-        far = None
-        if reach_m is not None and len(self.poly_cols) and self._poly_exclusion.any():
-            lb = self._bbox_clearance(p[0])
-            far = self._poly_exclusion & (lb > reach_m)
-            if force_cols is not None and len(force_cols):
-                far &= ~np.isin(self.poly_cols, force_cols)
-            if far.any():
-                edges = self._edges_for(~far)
-            else:
-                far = None
-        qh = self.horizontal_signed_distance(p[:, 0], p[:, 1], edges)
-        out = self._combine(qh, u)
-        if far is not None:
-            step = np.linalg.norm(p - p[0], axis=1)
-            out[:, self.poly_cols[far]] = lb[far] - step[:, None]
+        if reach_m is None:
+            return self._all.clearance(p)
+        out, _ = self.bounded_clearance(p, reach_m, force)
         return out
 
-    def _bbox_clearance(self, point: np.ndarray) -> np.ndarray:
-        """(Fp,) a lower bound of each polygon's 3-D distance from ``point`` (its bbox × band)."""
-        b = self._poly_bbox
-        dx = np.maximum(np.maximum(b[:, 0] - point[0], point[0] - b[:, 2]), 0.0)
-        dy = np.maximum(np.maximum(b[:, 1] - point[1], point[1] - b[:, 3]), 0.0)
-        cols = self.poly_cols
-        dz = np.maximum(np.maximum(self.floor_u[cols] - point[2], point[2] - self.ceil_u[cols]), 0.0)
-        return np.sqrt(dx * dx + dy * dy + dz * dz)
+    def bounded_clearance(self, p: np.ndarray, reach_m: float, force: np.ndarray | None = None,
+                          step_m: np.ndarray | None = None) -> tuple[np.ndarray, bool]:
+        """``clearance(p, reach_m, force)`` and whether any column was computed exactly.
 
-    def _edges_for(self, near: np.ndarray) -> _Edges:
+        ``step_m`` (K,) is ``|p_k - p_0|`` when the caller has it.
+        """
+        d = p[0] - self._anchor_pos
+        lb = self._anchor_val - np.sqrt((d * d).sum(axis=1))
+        near = lb <= reach_m
+        if force is not None:
+            near |= force
+        if step_m is None:
+            w = p - p[0]
+            step_m = np.sqrt((w * w).sum(axis=1))
+        out = lb - step_m[:, None]
+        if not near.any():
+            return out, False
+        cols = self._all if near.all() else self._columns(near)
+        exact = cols.clearance(p)
+        out[:, cols.cols] = exact
+        self._anchor_pos[cols.cols] = p[0]
+        self._anchor_val[cols.cols] = exact[0]
+        return out, True
+
+    def _columns(self, near: np.ndarray) -> _Columns:
         key = near.tobytes()
-        edges = self._edge_cache.get(key)
-        if edges is None:
-            if len(self._edge_cache) > 256:
-                self._edge_cache.clear()
-            idx = np.flatnonzero(near)
-            if len(idx):
-                edges = _Edges(self.poly_cols[idx], [self._poly_segs[i] for i in idx])
-            else:
-                edges = _Edges.__new__(_Edges)
-                edges.cols = np.zeros(0, dtype=np.intp)
-            self._edge_cache[key] = edges
-        return edges
+        cols = self._narrow.get(key)
+        if cols is None:
+            if len(self._narrow) > 256:
+                self._narrow.clear()
+            cols = self._narrow[key] = _Columns(self, np.flatnonzero(near))
+        return cols
 
     def breach_types(self, point_enu: np.ndarray, clearance: np.ndarray | None = None) -> np.ndarray:
         """(F,) FENCE_STATUS breach type of one point against each column (0 when compliant).
@@ -667,14 +714,15 @@ class Scene:
         out = np.where(violating, BREACH_BOUNDARY, BREACH_NONE)
         if not violating.any():
             return out
-        qh = self.horizontal_signed_distance(p[:, 0], p[:, 1])[0]
+        f = self.n_fences
+        qh = self.horizontal_signed_distance(p[:, 0], p[:, 1])[0, :f]
         u = p[0, 2]
-        incl = violating & (self.sign < 0) & (qh < -EDGE_TOLERANCE_M)
-        out = np.where(incl & (u < self.floor_u + EDGE_TOLERANCE_M), BREACH_MINALT, out)
-        out = np.where(incl & (u > self.ceil_u - EDGE_TOLERANCE_M), BREACH_MAXALT, out)
-        for j, s in zip(self.alt_cols, self._alt_sign):
-            if violating[j]:
-                out[j] = BREACH_MINALT if s > 0 else BREACH_MAXALT
+        incl = violating[:f] & (self.sign < 0) & (qh < -EDGE_TOLERANCE_M)
+        out[:f] = np.where(incl & (u < self.floor_u + EDGE_TOLERANCE_M), BREACH_MINALT, out[:f])
+        out[:f] = np.where(incl & (u > self.ceil_u - EDGE_TOLERANCE_M), BREACH_MAXALT, out[:f])
+        for j, s in enumerate(self._alt_sign):
+            if violating[f + j]:
+                out[f + j] = BREACH_MINALT if s > 0 else BREACH_MAXALT
         return out
 
 
@@ -690,7 +738,7 @@ def violates(fence: Fence, frame: LocalFrame, points_enu: np.ndarray) -> np.ndar
 
 
 __all__ = [
-    "Fence", "Scene", "load_fences", "parse_fences", "describe", "project", "violates",
+    "Fence", "Scene", "load_fences", "parse_fences", "describe", "project", "violates", "scene_columns",
     "circle_fence", "polygon_fence", "EDGE_TOLERANCE_M", "BREACH_NONE", "BREACH_MINALT",
     "BREACH_MAXALT", "BREACH_BOUNDARY",
 ]

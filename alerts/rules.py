@@ -64,7 +64,7 @@ from monitor.geo import LocalFrame
 from monitor.messages import Alert, TelemetrySample
 from monitor.protocols import PredictedPath
 
-from .fences import BREACH_NONE, EDGE_TOLERANCE_M, Fence, Scene, project
+from .fences import BREACH_NONE, EDGE_TOLERANCE_M, Fence, Scene, project, scene_columns
 
 NONE, ADVISORY, WARNING, BREACH = 0, 1, 2, 3
 LEVEL_NAMES = ("none", "advisory", "warning", "breach")
@@ -84,70 +84,78 @@ class Assessment:
     breach_type: np.ndarray
 
 
+_LEVEL_ROWS = np.array([[ADVISORY], [WARNING], [BREACH]], dtype=np.int8)
+
+
 def assess(scene: Scene, position_enu: np.ndarray, horizons_s: np.ndarray | None,
            centres_enu_m: np.ndarray | None, radii_m: np.ndarray | None, margin_m: float,
-           force_cols: np.ndarray | None = None, union: tuple[np.ndarray, int] | None = None) -> Assessment:
+           force: np.ndarray | None = None, union: tuple[np.ndarray, int] | None = None) -> Assessment:
     """The levels of one update against every column of ``scene`` (pure, vectorised).
 
+    ``force`` (bool, (F,)) columns are computed exactly even when far (open episodes).
     ``union`` = (inclusion columns, target column) folds several inclusion fences into one
-    (``max`` of their clearances) — the caller's column layout then drops the others.
+    (``max`` of their clearances); the caller then ignores the other columns. A NaN
+    centre shows nothing; a NaN radius shows the centre only.
     """
-    p0 = np.asarray(position_enu, dtype=float).reshape(1, 3)
+    p0 = np.asarray(position_enu, dtype=float).reshape(3)
     have_path = horizons_s is not None and centres_enu_m is not None and len(horizons_s)
     if have_path:
         h = np.asarray(horizons_s, dtype=float)
         c = np.asarray(centres_enu_m, dtype=float).reshape(-1, 3)
-        r = np.zeros(len(h)) if radii_m is None else np.nan_to_num(np.asarray(radii_m, dtype=float), nan=0.0)
-        pts = np.vstack([p0, c])
-        step = np.linalg.norm(c - p0, axis=1)
-        finite = np.isfinite(step)
-        reach = float(np.max(np.where(finite, step + r, 0.0))) + margin_m + 1.0
-        cl = scene.clearance(pts, reach_m=reach, force_cols=force_cols)
+        r = np.zeros(len(h)) if radii_m is None else np.asarray(radii_m, dtype=float)
+        pts = np.empty((len(h) + 1, 3))
+        pts[0] = p0
+        pts[1:] = c
+        d = pts - p0
+        step = np.sqrt((d * d).sum(axis=1))
+        reach = float(np.fmax.reduce(step[1:] + r))  # fmax ignores NaN centres and radii
+        if not math.isfinite(reach):
+            reach = float(np.fmax.reduce(step))
+        reach = max(reach, 0.0) if math.isfinite(reach) else 0.0
+        cl, any_near = scene.bounded_clearance(pts, reach + margin_m + 1.0, force, step)
+        if not any_near and union is None:
+            zeros = np.zeros(scene.size, dtype=np.int8)  # every fence beyond reach: nothing to say
+            return Assessment(zeros, zeros, np.full(scene.size, NAN), cl[0], zeros)
     else:
-        cl = scene.clearance(p0, force_cols=force_cols)
+        cl = scene.clearance(p0.reshape(1, 3), reach_m=max(margin_m, 0.0) + 1.0, force=force)
     if union is not None:
         cols, target = union
         cl[:, target] = cl[:, cols].max(axis=1)
     c0 = cl[0]
     tol = EDGE_TOLERANCE_M
-    breach = c0 <= tol
-    observed = np.where(breach, BREACH, NONE)
-    held = np.where(c0 <= margin_m, BREACH, NONE)
     ttb = np.full(c0.shape, NAN)
     if have_path:
         cp = cl[1:]
-        cp = np.where(np.isfinite(cp), cp, np.inf)  # a NaN centre shows nothing
-        viol = cp <= tol
-        warn = viol.any(axis=0)
         g = cp - r[:, None]
-        env = g <= tol
-        adv = env.any(axis=0) & ~warn
-        observed = np.where(breach, BREACH, np.where(warn, WARNING, np.where(adv, ADVISORY, NONE)))
-        warn_h = (cp <= margin_m).any(axis=0)
-        adv_h = (g <= margin_m).any(axis=0)
-        held = np.where(c0 <= margin_m, BREACH, np.where(warn_h, WARNING, np.where(adv_h, ADVISORY, NONE)))
-        sel = ~breach & (warn | adv)
-        if sel.any():
-            ttb = np.where(warn, _first_crossing(h, c0, cp, viol), ttb)
-            ttb = np.where(adv, _first_crossing(h, c0, g, env), ttb)
-    btype = scene.breach_types(p0[0], c0) if breach.any() else np.full(c0.shape, BREACH_NONE)
-    return Assessment(observed.astype(np.int8), np.maximum(held, observed).astype(np.int8), ttb, c0, btype)
+        # fmin ignores NaN: a NaN centre or radius never shows a level by itself.
+        rows = np.stack([np.fmin.reduce(g, axis=0), np.fmin.reduce(cp, axis=0), c0])
+        observed = ((rows <= tol) * _LEVEL_ROWS).max(axis=0)
+        held = ((rows <= max(margin_m, tol)) * _LEVEL_ROWS).max(axis=0)
+        sel = np.flatnonzero((observed == WARNING) | (observed == ADVISORY))
+        if len(sel):
+            for j in sel:
+                values = cp[:, j] if observed[j] == WARNING else g[:, j]
+                ttb[j] = _first_crossing(h, c0[j], values)
+    else:
+        observed = np.where(c0 <= tol, BREACH, NONE).astype(np.int8)
+        held = np.where(c0 <= max(margin_m, tol), BREACH, NONE).astype(np.int8)
+    btype = scene.breach_types(p0, c0) if observed.max(initial=0) == BREACH else np.zeros(c0.shape, np.int8)
+    return Assessment(observed, held, ttb, c0, btype)
 
 
-def _first_crossing(h: np.ndarray, c0: np.ndarray, values: np.ndarray, hit: np.ndarray) -> np.ndarray:
-    """(F,) time at which ``values`` (H, F) first reaches 0, linear between horizons.
-
-    The point before the first hit is the previous horizon, or the current position
-    (h = 0, value ``c0``) when the first horizon already hits.
-    """
-    k = np.argmax(hit, axis=0)
-    cols = np.arange(values.shape[1])
-    v_k = values[k, cols]
-    prev_v = np.where(k > 0, values[np.maximum(k - 1, 0), cols], c0)
-    prev_h = np.where(k > 0, h[np.maximum(k - 1, 0)], 0.0)
-    denom = prev_v - v_k
-    frac = np.where(denom > 0, np.clip(prev_v / np.where(denom > 0, denom, 1.0), 0.0, 1.0), 1.0)
-    return prev_h + (h[k] - prev_h) * frac
+def _first_crossing(h: np.ndarray, c0: float, values: np.ndarray) -> float:
+    """The time ``values`` (H,) first reaches 0 (≤ the edge tolerance), linear between
+    horizons; the point before the first horizon is the current position (h = 0, ``c0``)."""
+    hit = values <= EDGE_TOLERANCE_M
+    k = int(np.argmax(hit))
+    if not hit[k]:
+        return NAN
+    prev_v, prev_h = (float(values[k - 1]), float(h[k - 1])) if k else (float(c0), 0.0)
+    v_k = float(values[k])
+    if not math.isfinite(prev_v) or prev_v <= v_k:
+        return float(h[k])
+    frac = min(max(prev_v / (prev_v - v_k), 0.0), 1.0)
+    return prev_h + (float(h[k]) - prev_h) * frac
 
 
 @dataclass(slots=True)
@@ -188,40 +196,45 @@ class GeofenceMonitor:
         self._active = np.zeros(0, dtype=bool)
         self._m = int(self.alert_cfg.raise_m)
         self._n = int(self.alert_cfg.raise_n)
-        self._hist = np.zeros((self._n, 0), dtype=np.int8)
         self._hist_i = 0
+        self._layout()
 
     # -- scene -----------------------------------------------------------------------
 
-    def _prepare(self, frame: LocalFrame) -> None:
-        """Project the fences on ``frame`` once (again only if the frame changes)."""
+    def _layout(self) -> None:
+        """Column layout of the checks (``alerts.fences.scene_columns``): polygon fences,
+        circle fences, the global altitude limits; the inclusion fences folded into one
+        check when ``inclusion_union``; names made unique."""
         g = self.geofence_cfg
-        scene = project(self.fences, frame, g.min_alt_m, g.max_alt_m)
-        names, kinds = list(scene.names), list(scene.kinds)
-        cols = list(range(scene.size))
+        layout = scene_columns(self.fences, g.min_alt_m, g.max_alt_m)
+        names = [name for _, name, _ in layout]
+        kinds = [kind for _, _, kind in layout]
+        cols = list(range(len(layout)))
         union = None
         incl = [j for j, k in enumerate(kinds) if k == "inclusion"]
         if g.inclusion_union and len(incl) > 1:
-            target = incl[0]
-            union = (np.array(incl, dtype=np.intp), target)
-            label = "inclusion union (" + ", ".join(names[j] for j in incl) + ")"
-            names[target] = label
+            union = (np.array(incl, dtype=np.intp), incl[0])
+            names[incl[0]] = "inclusion union (" + ", ".join(names[j] for j in incl) + ")"
             cols = [j for j in cols if j not in incl[1:]]
         # Unique names keep ids and messages unambiguous when files repeat a name.
         seen: dict[str, int] = {}
         self._names = []
         for j in cols:
-            base = names[j]
-            seen[base] = seen.get(base, 0) + 1
-            self._names.append(base if seen[base] == 1 else f"{base}#{seen[base]}")
+            seen[names[j]] = seen.get(names[j], 0) + 1
+            self._names.append(names[j] if seen[names[j]] == 1 else f"{names[j]}#{seen[names[j]]}")
         self._kinds = [kinds[j] for j in cols]
         self._cols = np.array(cols, dtype=np.intp)
+        self._all_cols = len(cols) == len(layout)
         self._union = union
-        if self._scene is None or len(self._pairs) != len(cols):
-            self._pairs = [_Pair() for _ in cols]
-            self._active = np.zeros(len(cols), dtype=bool)
-            self._hist = np.zeros((self._n, len(cols)), dtype=np.int8)
-        self._scene = scene
+        self._pairs = [_Pair() for _ in cols]
+        self._active = np.zeros(len(cols), dtype=bool)
+        self._force = np.zeros(len(layout), dtype=bool)
+        self._hist = np.zeros((self._n, len(cols)), dtype=np.int8)
+
+    def _prepare(self, frame: LocalFrame) -> None:
+        """Project the fences on ``frame`` once (again only if the frame changes)."""
+        g = self.geofence_cfg
+        self._scene = project(self.fences, frame, g.min_alt_m, g.max_alt_m)
         self._frame = frame
 
     @property
@@ -231,18 +244,17 @@ class GeofenceMonitor:
 
     def assess(self, frame: LocalFrame, position_enu: np.ndarray, path: PredictedPath | None,
                radii_m: np.ndarray | None) -> Assessment:
-        """The levels of one update without touching the lifecycle (pure)."""
+        """The levels of one update without touching the lifecycle."""
         if self._scene is None or (frame is not self._frame and frame != self._frame):
             self._prepare(frame)
         horizons = centres = None
         if path is not None:
             horizons, centres = path.horizons_s, path.centres_enu_m
-        force = self._cols[self._active] if self._active.any() else None
         a = assess(self._scene, position_enu, horizons, centres, radii_m, self.alert_cfg.clear_margin_m,
-                   force, self._union)
-        if len(self._cols) != self._scene.size:
-            a = Assessment(a.observed[self._cols], a.held[self._cols], a.time_to_breach_s[self._cols],
-                           a.clearance_m[self._cols], a.breach_type[self._cols])
+                   self._force, self._union)
+        if not self._all_cols:
+            c = self._cols
+            a = Assessment(a.observed[c], a.held[c], a.time_to_breach_s[c], a.clearance_m[c], a.breach_type[c])
         return a
 
     # -- lifecycle -------------------------------------------------------------------
@@ -267,24 +279,21 @@ class GeofenceMonitor:
             lat, lon, alt = float(la), float(lo), float(al)
         out: list[Alert] = []
         cfg = self.alert_cfg
-        hist = self._hist if self._hist_i >= self._n else self._hist[:self._hist_i]
-        for j in candidates:
-            j = int(j)
+        hist = (self._hist if self._hist_i >= self._n else self._hist[:self._hist_i])[:, candidates]
+        # M of the last N observations at that level or above.
+        warn_ok = ((hist >= WARNING).sum(axis=0) >= self._m).tolist()
+        adv_ok = ((hist >= ADVISORY).sum(axis=0) >= self._m).tolist()
+        observed, held_levels = a.observed[candidates].tolist(), a.held[candidates].tolist()
+        for i, j in enumerate(candidates.tolist()):
             pair = self._pairs[j]
-            obs, held = int(a.observed[j]), int(a.held[j])
+            obs, held = observed[i], held_levels[i]
             for level in range(1, held + 1):
                 pair.last_held_t_s[level] = t_s
             if obs == BREACH:
                 target = BREACH
             else:
-                column = hist[:, j]
-                if np.count_nonzero(column >= WARNING) >= self._m:
-                    target = WARNING
-                elif np.count_nonzero(column >= ADVISORY) >= self._m:
-                    target = ADVISORY
-                else:
-                    target = NONE
-                target = min(target, max(obs, held))  # never raise what no longer holds
+                target = WARNING if warn_ok[i] else (ADVISORY if adv_ok[i] else NONE)
+                target = min(target, held)  # never raise what no longer holds
             kind = None
             if target > pair.level:
                 if pair.level == NONE:
@@ -310,6 +319,9 @@ class GeofenceMonitor:
                 continue
             pair.last_emit_t_s = t_s
             self._active[j] = pair.level > NONE
+            self._force[self._cols[j]] = self._active[j]
+            if self._union is not None and self._cols[j] == self._union[1]:
+                self._force[self._union[0]] = self._active[j]
             out.append(self._alert(j, kind, t_s, a, lat, lon, alt))
         return out
 

@@ -21,8 +21,9 @@ How a radius is made::
 * ``f_h`` is the vehicle's own online correction (adaptive conformal inference, Gibbs &
   Candès 2021): every past prediction whose horizon has elapsed is checked against the
   position the track then recorded; a miss widens ``f_h`` by ``exp(gamma·p)``, a hit narrows
-  it by ``exp(-gamma·(1 - p))``, so over a flight the vehicle's own miss rate is driven to
-  ``1 - p`` whatever generator or autopilot produced it. This is what carries the
+  it by ``exp(-gamma·(1 - p))`` (per 0.1 s of flight the prediction stands for, so the
+  speed of adaptation does not depend on the update rate), so over a flight the vehicle's
+  own miss rate is driven to ``1 - p`` whatever generator or autopilot produced it. This is what carries the
   calibration to flights unlike the simulator's, and it widens the envelope by itself when
   the link rate drops or the vehicle's recent residuals grow.
 
@@ -65,6 +66,8 @@ TABLE_STATES: tuple[str, ...] = FLIGHT_STATES + ("any",)
 
 
 _EPS = 1e-9
+#: The online factor's step ``gamma`` is per this much flight time.
+ACI_TIME_UNIT_S = 0.1
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -200,8 +203,8 @@ def fit_calibration_table(scores: np.ndarray, state_idx: np.ndarray, horizon_idx
 
     ``state_idx`` indexes ``FLIGHT_STATES`` (the *recognised* state, as at run time);
     the last state row pools all states. A cell with fewer than ``min_count`` scores
-    takes its value from the pooled row of its bucket, then from all buckets pooled, so
-    every cell holds a finite quantile. Returns the table and the counts behind it.
+    takes the value of its state over all rate buckets, else the pooled row of its
+    bucket, else everything pooled, so every cell holds a finite quantile. Returns the table and the counts behind it.
     """
     n_b, n_s, n_p = len(DT_BUCKET_EDGES_S) + 1, len(TABLE_STATES), len(TABLE_PROBABILITIES)
     q = np.full((n_b, n_s, n_horizons, n_p), np.nan)
@@ -214,15 +217,24 @@ def fit_calibration_table(scores: np.ndarray, state_idx: np.ndarray, horizon_idx
     for h in range(n_horizons):
         at_h = horizon_idx == h
         pooled_all = quantiles(at_h)
+        per_state_all = []
+        for si in range(len(FLIGHT_STATES)):
+            sel = at_h & (state_idx == si)
+            per_state_all.append(quantiles(sel) if sel.sum() >= min_count else None)
         for b in range(n_b):
             in_b = at_h & (bucket_idx == b)
             counts[b, -1, h] = int(in_b.sum())
             pooled_b = quantiles(in_b) if counts[b, -1, h] >= min_count else pooled_all
             q[b, -1, h] = pooled_b
-            for s in range(len(FLIGHT_STATES)):
-                sel = in_b & (state_idx == s)
-                counts[b, s, h] = int(sel.sum())
-                q[b, s, h] = quantiles(sel) if counts[b, s, h] >= min_count else pooled_b
+            for si in range(len(FLIGHT_STATES)):
+                sel = in_b & (state_idx == si)
+                counts[b, si, h] = int(sel.sum())
+                if counts[b, si, h] >= min_count:
+                    q[b, si, h] = quantiles(sel)
+                elif per_state_all[si] is not None:
+                    q[b, si, h] = per_state_all[si]
+                else:
+                    q[b, si, h] = pooled_b
     # A quantile must not fall as the probability rises (ties/inf guard), nor be inf.
     q = np.maximum.accumulate(np.where(np.isfinite(q), q, np.nan), axis=-1)
     q = np.where(np.isfinite(q), q, np.nanmax(q) if np.isfinite(np.nanmax(q)) else 3.0)
@@ -339,12 +351,14 @@ class _Pending:
     target_t: np.ndarray = field(init=False)
     centres: np.ndarray = field(init=False)
     radii: np.ndarray = field(init=False)
+    weight: np.ndarray = field(init=False)
     head: int = 0
 
     def __post_init__(self) -> None:
         self.target_t = np.full((self.size, self.n_h), np.inf)
         self.centres = np.zeros((self.size, self.n_h, 3))
         self.radii = np.zeros((self.size, self.n_h))
+        self.weight = np.zeros(self.size)
 
 
 class _OnlineState:
@@ -356,6 +370,7 @@ class _OnlineState:
         self.gamma = gamma
         self.pending = _Pending(size=256, n_h=len(self.horizons_s))
         self.last_t = -math.inf
+        self.last_issue_t = -math.inf
         self.checked = 0
         self.misses = 0
 
@@ -464,22 +479,27 @@ class Envelope:
         where = np.stack([np.interp(target, t, pos[:, k]) for k in range(3)], axis=1)
         err = np.linalg.norm(where - pend.centres[rows, cols], axis=1)
         miss = (err > pend.radii[rows, cols]).astype(float)
+        weight = pend.weight[rows]
         miss_rate = 1.0 - self.probability
         for j in range(len(st.horizons_s)):
             sel = ok & (cols == j)
             n = int(sel.sum())
             if n:
-                m = float(miss[sel].sum())
-                st.log_f[j] += self.aci_gamma * (m - n * miss_rate)
+                st.log_f[j] += self.aci_gamma * float(np.sum(weight[sel] * (miss[sel] - miss_rate)))
                 st.checked += n
-                st.misses += int(m)
+                st.misses += int(miss[sel].sum())
         np.clip(st.log_f, *self.log_f_bounds, out=st.log_f)
         pend.target_t[rows, cols] = np.inf
 
     def _remember(self, st: _OnlineState, track: Track, path: PredictedPath, r: np.ndarray) -> None:
         pend = st.pending
         i = pend.head
-        pend.target_t[i] = track.t[-1] + st.horizons_s
+        t_now = float(track.t[-1])
+        # Each check weighs the flight time its prediction stands for (in 0.1 s units), so
+        # the adaptation speed per second of flight does not depend on the update rate.
+        pend.weight[i] = min(max(t_now - st.last_issue_t, 0.0), 1.0) / ACI_TIME_UNIT_S
+        st.last_issue_t = t_now
+        pend.target_t[i] = t_now + st.horizons_s
         pend.centres[i] = path.centres_enu_m
         pend.radii[i] = r
         pend.head = (i + 1) % pend.size

@@ -24,6 +24,7 @@ import asyncio
 import collections
 import logging
 import os
+import re
 import threading
 import time
 from dataclasses import dataclass
@@ -329,6 +330,7 @@ class MavlinkIngest:
 
     def report(self) -> dict:
         out = dict(self.stats)
+        out["mavsdk_callbacks_dropped"] = mavsdk_callbacks_dropped
         out["tracked_system_ids"] = len(self._tracked)
         out["unknown_system_ids"] = dict(sorted(self.unknown_ids.items()))
         out["conflicting_system_ids"] = {k: sorted(v) for k, v in self.conflicts.items()}
@@ -340,7 +342,16 @@ class _NoTap:
         pass
 
 
+#: MAVSDK's own count of subscription callbacks it dropped (from its log line).
+mavsdk_callbacks_dropped = 0
+_DROPPED = re.compile(r"Dropping subscription callbacks \((\d+) so far\)")
+
+
 def _mavsdk_log(level, message: str, file, line) -> bool:
+    global mavsdk_callbacks_dropped
+    m = _DROPPED.search(message)
+    if m:
+        mavsdk_callbacks_dropped = max(mavsdk_callbacks_dropped, int(m.group(1)))
     log.log({0: logging.DEBUG, 1: logging.DEBUG, 2: logging.INFO}.get(int(level), logging.WARNING),
             "mavsdk: %s", message)
     return True  # keep MAVSDK from printing to stderr itself

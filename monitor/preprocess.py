@@ -252,6 +252,10 @@ class _Window:
             old = self.values.popleft()
             self._sum -= old
             self._sq -= old * old
+            self._appended = getattr(self, "_appended", 0) + 1
+            if self._appended % SIGMA_WINDOW == 0:  # shed accumulated rounding
+                arr = np.asarray(self.values)
+                self._sum, self._sq = arr.sum(axis=0), (arr * arr).sum(axis=0)
 
     def bounds(self, k: float, floor: np.ndarray):
         """``sigma_bounds`` of the window (the floors alone, doubled, while it fills)."""
@@ -267,7 +271,7 @@ class _Window:
         n = len(self.values)
         if n < SIGMA_MIN_COUNT:
             return np.full(self.width, np.nan)
-        return np.sqrt(self._sq / n)
+        return np.sqrt(np.maximum(self._sq / n, 0.0))
 
 
 class StreamingPreprocessor:
@@ -331,7 +335,7 @@ class StreamingPreprocessor:
         self._pos_window = _Window(3)
         self._press_window = _Window(1)
         self._att_window = _Window(3)
-        self._vel_trusted = False
+        self._vel_trusted = True     # until the positions disagree with the velocity
         self._vel_mismatch = math.nan
         self._ab_pos = None          # position-only α-β tracker (trust check, fallback)
         self._ab_vel = np.zeros(3)
@@ -353,9 +357,11 @@ class StreamingPreprocessor:
         boot = float(sample.time_boot_s)
         if not self.vehicle_clock or not math.isfinite(boot):
             return t_rx
-        if (not math.isfinite(self._clock_offset) or boot < self._last_boot - 1e-3
-                or t_rx - (boot + self._clock_offset) > 2.0
-                or t_rx - (boot + self._clock_offset) < -2.0):
+        if boot < self._last_boot and self._last_boot - boot < 2.0:
+            return boot + self._clock_offset  # a late or repeated packet: out of order
+        if (not math.isfinite(self._clock_offset) or boot < self._last_boot
+                or abs(t_rx - (boot + self._clock_offset)) > 2.0):
+            # First sample, a reboot (the boot clock jumped back) or a clock jump.
             if math.isfinite(self._clock_offset) and self._times:
                 self._restart(track, "clock_resync")
             self._clock_offset = t_rx - boot
@@ -432,23 +438,30 @@ class StreamingPreprocessor:
             return None
         return 0.5 * (v0 + v1)
 
-    def _position_residual(self, raw: np.ndarray, t: float) -> np.ndarray:
+    def _position_residual(self, raw: np.ndarray, t: float, velocity: np.ndarray | None) -> np.ndarray:
         dt = t - self._times[-1]
-        v = self._velocity_for(raw)
-        if v is None:
-            v = self._ab_vel
+        v = self._ab_vel if velocity is None else velocity
         return raw[0:3] - (self._raw[-1][0:3] + v * dt)
 
     def _gate_position(self, raw: np.ndarray, t: float) -> tuple[bool, np.ndarray]:
-        resid = self._position_residual(raw, t)
         dt = t - self._times[-1]
         floor = np.array([self.position_floor_m, self.position_floor_m, self.altitude_floor_m])
         low, high = self._pos_window.bounds(self.sigma_k, floor)
+        v_rep = self._velocity_for(raw)
         # A trapezoid of reported velocities is exact for constant acceleration, so only a
         # little slack is needed with them; the α-β fallback lags a manoeuvre.
-        accel = 0.5 if self._velocity_for(raw) is not None else self.accel_slack_m_s2
+        accel = 0.5 if v_rep is not None else self.accel_slack_m_s2
         slack = accel * dt * dt
+        resid = self._position_residual(raw, t, v_rep)
         ok = bool(np.all(resid >= low - slack) and np.all(resid <= high + slack))
+        if not ok and len(self._times) < 10:
+            # Warm-up: whether the reported velocity can be trusted is not known yet.
+            if len(self._times) < 3:
+                return True, resid * 0.0
+            alt = self._position_residual(raw, t, None)
+            slack = self.accel_slack_m_s2 * dt * dt
+            if np.all(alt >= low - slack) and np.all(alt <= high + slack):
+                return True, alt
         return ok, resid
 
     def _gate_channels(self, raw: np.ndarray, t: float) -> None:

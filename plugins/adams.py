@@ -36,7 +36,7 @@ import numpy as np
 from monitor.envelope import regression_interval_radius  # noqa: F401  (formula (16), 1-D form)
 from monitor.protocols import PredictedPath
 from monitor.track import Track
-from plugins.kalman import fitted_velocity, velocity_consistent
+from plugins.kalman import fitted_velocity, local_slope_velocity, track_velocities
 
 
 @dataclass(frozen=True)
@@ -67,29 +67,6 @@ AM4 = np.array([9.0, 19.0, -5.0, 1.0]) / 24.0
 
 
 # ------------------------------------------------------------------------- pure core
-def local_slope_velocity(t: np.ndarray, pos: np.ndarray, half_window: int = 4) -> np.ndarray:
-    """(N, 3) velocities: the slope of a least-squares line through the rows within
-    ±``half_window`` of each row (fewer at the ends, so the newest uses only the past)."""
-    n = len(t)
-    idx = np.arange(n)
-    lo = np.maximum(idx - half_window, 0)
-    hi = np.minimum(idx + half_window + 1, n)
-    tc = t - t[-1]
-
-    def window_sum(values: np.ndarray) -> np.ndarray:
-        c = np.concatenate([np.zeros((1,) + values.shape[1:]), np.cumsum(values, axis=0)])
-        return c[hi] - c[lo]
-
-    m = (hi - lo).astype(float)
-    st, stt = window_sum(tc), window_sum(tc * tc)
-    sx, stx = window_sum(pos), window_sum(tc[:, None] * pos)
-    den = m * stt - st * st
-    ok = den > 1e-12
-    v = np.zeros((n, 3))
-    v[ok] = (m[ok, None] * stx[ok] - st[ok, None] * sx[ok]) / den[ok, None]
-    return v
-
-
 def design_matrix(x: np.ndarray, tau: np.ndarray) -> np.ndarray:
     """Regressors of formula (14) per axis: (..., 6) = [x², τ², xτ, x, τ, 1]."""
     return np.stack([x * x, tau * tau, x * tau, x, tau, np.ones_like(x)], axis=-1)
@@ -248,15 +225,7 @@ class AdamsPredictor:
         return self.settings.get(state, self.generic) if self.state_aware else self.generic
 
     def _velocities(self, rows: np.ndarray) -> np.ndarray:
-        t, pos, vel = rows[:, 0], rows[:, 1:4], rows[:, 4:7]
-        v_pos = local_slope_velocity(t, pos)
-        if not self.use_reported_velocity:
-            return v_pos
-        v_fit, _ = fitted_velocity(t[-20:], pos[-20:])
-        if velocity_consistent(vel[-1], v_fit):
-            good = np.all(np.isfinite(vel), axis=1)
-            return np.where(good[:, None], vel, v_pos)
-        return v_pos
+        return track_velocities(rows, self.use_reported_velocity)[0]
 
     def predict(self, track: Track, state: str, horizons_s: np.ndarray) -> PredictedPath:
         hs = np.asarray(horizons_s, dtype=float)

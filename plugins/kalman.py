@@ -27,6 +27,7 @@ classes, like filterpy itself.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import IMMEstimator, KalmanFilter
@@ -362,22 +363,167 @@ def robust_quadratic_fit(t: np.ndarray, pos: np.ndarray, min_threshold_m: float 
                          passes: int = 2) -> tuple[np.ndarray, np.ndarray, float]:
     """Quadratic least squares of positions on time (t relative to the newest row).
 
-    Points whose residual exceeds ``max(min_threshold_m, 3·1.4826·MAD)`` are dropped and
-    the fit repeated (GPS glitch rejection). Returns coefficients (3, 3) [c0, c1, c2] per
-    axis (``p(τ) = c0 + c1 τ + c2 τ²``), the kept mask and the RMS radial residual.
+    Points whose residual exceeds ``max(min_threshold_m, median + 3·1.4826·MAD)`` are
+    dropped and the fit repeated (GPS glitch rejection). Returns coefficients (3, 3)
+    [c0, c1, c2] per axis (``p(τ) = c0 + c1 τ + c2 τ²``), the kept mask and the RMS radial
+    residual.
     """
+    return robust_poly_fit(t, pos, 2, min_threshold_m, passes)
+
+
+@dataclass
+class Kinematics:
+    """What the learnt and state-aware predictors read off the newest seconds of a track.
+
+    ``theta`` is the course angle ``atan2(v_n, v_e)`` (counter-clockwise from east, so a
+    positive ``omega`` is a left turn), ``turned`` the heading change (rad, signed) of the
+    current turning episode."""
+
+    p0: np.ndarray  # (3,) smoothed newest position
+    v: np.ndarray  # (3,) velocity
+    acc: np.ndarray  # (3,) acceleration
+    speed_h: float
+    theta: float
+    omega: float
+    a_long: float
+    omega_dot: float
+    turned: float
+    resid: float
+    dt: float
+
+
+def local_slope_velocity(t: np.ndarray, pos: np.ndarray, half_window: int = 4) -> np.ndarray:
+    """(N, 3) velocities: the slope of a least-squares line through the rows within
+    ±``half_window`` of each row (fewer at the ends, so the newest uses only the past)."""
+    n = len(t)
+    idx = np.arange(n)
+    lo = np.maximum(idx - half_window, 0)
+    hi = np.minimum(idx + half_window + 1, n)
+    tc = t - t[-1]
+
+    def window_sum(values: np.ndarray) -> np.ndarray:
+        c = np.concatenate([np.zeros((1,) + values.shape[1:]), np.cumsum(values, axis=0)])
+        return c[hi] - c[lo]
+
+    m = (hi - lo).astype(float)
+    st, stt = window_sum(tc), window_sum(tc * tc)
+    sx, stx = window_sum(pos), window_sum(tc[:, None] * pos)
+    den = m * stt - st * st
+    ok = den > 1e-12
+    v = np.zeros((n, 3))
+    v[ok] = (m[ok, None] * stx[ok] - st[ok, None] * sx[ok]) / den[ok, None]
+    return v
+
+
+def track_velocities(rows: np.ndarray, use_reported_velocity: bool = True) -> tuple[np.ndarray, bool]:
+    """(N, 3) velocities of ``rows``: the reported ones when the newest agrees with the
+    positions (rows without one take the position slope), else local position slopes.
+    Also whether the reported velocity was used."""
+    t, pos, vel = rows[:, 0], rows[:, 1:4], rows[:, 4:7]
+    half = max(2, int(round(0.5 / max(float(np.median(np.diff(t))) if len(t) > 1 else 0.1, 1e-3))))
+    v_pos = local_slope_velocity(t, pos, half)
+    if use_reported_velocity and len(rows) >= 3:
+        v_fit, _ = fitted_velocity(t[-20:], pos[-20:])
+        if velocity_consistent(vel[-1], v_fit):
+            good = np.all(np.isfinite(vel), axis=1)
+            return np.where(good[:, None], vel, v_pos), True
+    return v_pos, False
+
+
+def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_velocity: bool = True,
+                        turn_window_s: float = 40.0, max_turn_rate_deg_s: float = 40.0) -> Kinematics:
+    """Position, velocity, course, turn rate and their rates over the last ``window_s``.
+
+    Position: a robust (glitch rejecting) quadratic fit at the newest row. Velocity: the
+    reported one when it agrees with the positions, else the fit's. Turn rate: the slope
+    of a speed-weighted line through the course angles of the window's velocities
+    (unbiased for a steady turn, unlike the curvature of a position quadratic); its
+    rate ``omega_dot`` from the curvature of a quadratic through them.
+    """
+    rows = track.tail(window_s)
+    n = len(rows)
+    dt = float(np.median(np.diff(rows[:, 0]))) if n >= 2 else 0.1
+    if n < 5:
+        p = rows[-1, 1:4].copy() if n else np.zeros(3)
+        v, resid = fitted_velocity(rows[:, 0], rows[:, 1:4]) if n >= 3 else (np.zeros(3), 2.0)
+        sp = float(math.hypot(v[0], v[1]))
+        return Kinematics(p, v, np.zeros(3), sp, math.atan2(v[1], v[0]), 0.0, 0.0, 0.0, 0.0,
+                          max(resid, 1.0), dt)
+    tc = rows[:, 0] - rows[-1, 0]
+    coef, keep, resid = robust_poly_fit(tc, rows[:, 1:4], 2)
+    p0, v, acc = coef[:, 0].copy(), coef[:, 1].copy(), 2.0 * coef[:, 2]
+    vels, reported = track_velocities(rows, use_reported_velocity)
+    if reported:
+        v = vels[-1].copy()
+    sp_series = np.hypot(vels[:, 0], vels[:, 1])
+    sp = float(math.hypot(v[0], v[1]))
+    wmax = math.radians(max_turn_rate_deg_s)
+    omega = omega_dot = a_long = 0.0
+    theta = math.atan2(v[1], v[0])
+    use = keep & (sp_series > 1.0)
+    if sp > 1.0 and use.sum() >= 4:
+        heading = np.unwrap(np.arctan2(vels[use, 1], vels[use, 0]))
+        tu = tc[use]
+        w = sp_series[use]
+        hc = np.polynomial.polynomial.polyfit(tu, heading, 1, w=w)
+        omega = float(np.clip(hc[1], -wmax, wmax))
+        if use.sum() >= 12:
+            hc2 = np.polynomial.polynomial.polyfit(tu, heading, 2, w=w)
+            omega_dot = float(np.clip(2.0 * hc2[2], -0.2, 0.2))
+        sc = np.polynomial.polynomial.polyfit(tu, sp_series[use], 1)
+        a_long = float(sc[1])
+    turned = turning_episode(track, omega, turn_window_s) if abs(omega) > math.radians(2.0) else 0.0
+    return Kinematics(p0, v, acc, sp, theta, omega, a_long, omega_dot, turned, resid, dt)
+
+
+def turning_episode(track: Track, omega: float, window_s: float = 40.0,
+                    min_rate_deg_s: float = 2.0, step_s: float = 1.0, baseline_s: float = 2.0) -> float:
+    """Heading change (rad, signed) since the current turn in the sense of ``omega`` began.
+
+    Headings from ``baseline_s`` position differences every ``step_s``; walking back from the newest,
+    the episode ends where the heading rate falls below ``min_rate_deg_s`` or turns the
+    other way."""
+    rows = track.tail(window_s)
+    if len(rows) < 4:
+        return 0.0
+    t = rows[:, 0]
+    grid = np.arange(t[-1], t[0] + baseline_s, -step_s)[::-1]
+    if len(grid) < 3:
+        return 0.0
+    e = np.interp(grid, t, rows[:, 1])
+    nn = np.interp(grid, t, rows[:, 2])
+    e0 = np.interp(grid - baseline_s, t, rows[:, 1])
+    n0 = np.interp(grid - baseline_s, t, rows[:, 2])
+    heading = np.unwrap(np.arctan2(nn - n0, e - e0))
+    moving = np.hypot(e - e0, nn - n0) > 0.5
+    rate = np.diff(heading) / step_s
+    sign = 1.0 if omega > 0 else -1.0
+    ok = (sign * rate > math.radians(min_rate_deg_s)) & moving[1:] & moving[:-1]
+    k = len(ok)
+    while k > 0 and ok[k - 1]:
+        k -= 1
+    # The newest difference lags the present by half the baseline: add that much turn.
+    lag = omega * baseline_s / 2.0
+    return float(heading[-1] - heading[k] + lag) if k < len(ok) else float(lag)
+
+
+def robust_poly_fit(t: np.ndarray, pos: np.ndarray, degree: int = 2, min_threshold_m: float = 3.0,
+                    passes: int = 2) -> tuple[np.ndarray, np.ndarray, float]:
+    """Polynomial least squares of positions on time with glitch rejection (see
+    ``robust_quadratic_fit``); coefficients (3, degree + 1), lowest order first."""
     keep = np.ones(len(t), dtype=bool)
-    a = np.stack([np.ones_like(t), t, t * t], axis=1)
-    coef = np.zeros((3, 3))
+    a = np.vander(t, degree + 1, increasing=True)
+    coef = np.zeros((degree + 1, 3))
     resid = 1.0
     for _ in range(passes + 1):
-        if keep.sum() < 4:
+        if keep.sum() < degree + 2:
             break
         coef, *_ = np.linalg.lstsq(a[keep], pos[keep], rcond=None)
         r = np.linalg.norm(a @ coef - pos, axis=1)
         resid = float(np.sqrt(np.mean(r[keep] ** 2)))
-        mad = float(np.median(np.abs(r[keep] - np.median(r[keep]))))
-        new_keep = r <= max(min_threshold_m, 3.0 * 1.4826 * mad + np.median(r[keep]))
+        med = float(np.median(r[keep]))
+        mad = float(np.median(np.abs(r[keep] - med)))
+        new_keep = r <= max(min_threshold_m, med + 3.0 * 1.4826 * mad)
         if np.array_equal(new_keep, keep):
             break
         keep = new_keep

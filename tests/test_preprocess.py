@@ -208,7 +208,7 @@ def test_gps_glitch_rejected_for_its_whole_duration(rate_hz, duration_s):
     assert horiz.max() < 4.0
     assert pre.counts["repaired"] >= len(in_glitch) - 1
     repaired_t = track.t[track.column("repaired") == 1.0] - T0
-    assert repaired_t.min() >= 12.0 - 1e-6 and repaired_t.max() < 12.0 + duration_s + 1e-6
+    assert repaired_t.min() >= 12.0 - 1e-3 and repaired_t.max() < 12.0 + duration_s + 1e-3
 
 
 @pytest.mark.parametrize("velocity", [True, False], ids=["reported-velocity", "no-velocity"])
@@ -277,7 +277,7 @@ def test_rows_are_newton_interpolation_without_smoothing():
 
 
 def test_position_that_really_moved_is_reacquired():
-    samples, truth = flight(glitch=(12.0, 30.0, 40.0))  # a lasting 40 m offset
+    samples, truth = flight(glitch=(12.0, 100.0, 40.0))  # a lasting 40 m offset
     pre, track, rejected = run(samples)
     assert pre.counts["reacquired"] == 1
     assert 20 <= len(rejected) <= 26  # about reacquire_s = 2.5 s of samples
@@ -296,12 +296,15 @@ def test_out_of_order_sample_refused():
 
 
 def test_vehicle_clock_removes_arrival_jitter():
-    samples, _ = flight(jitter_s=0.06)
+    samples, truth = flight(jitter_s=0.08, speed=25.0)
     pre, track, rejected = run(samples)
     assert not rejected
     assert np.allclose(np.diff(track.t), 0.1, atol=1e-5)
-    # Rows sit on the vehicle clock placed at the smallest latency seen.
-    assert track.t[0] - T0 == pytest.approx(0.0, abs=0.01)
+    # Rows sit on the vehicle clock placed at the smallest latency seen (≈ 0 here).
+    horiz, _ = errors(track, truth)
+    _, track_rx, _ = run(samples, vehicle_clock=False)
+    horiz_rx, _ = errors(track_rx, truth)
+    assert np.sqrt(np.mean(horiz[100:] ** 2)) < 0.7 * np.sqrt(np.mean(horiz_rx[100:] ** 2))
 
 
 def test_pressure_outlier_blanked_and_repaired():

@@ -25,7 +25,7 @@ vertical-speed lag τ (s)    0.4–1.2            0.8–1.6          first-order
 turn-rate / bank lag τ (s)  0.2–0.6            0.3–0.9          turn rate (MC), bank (FW)
 drag coefficient (1/s)      0.15–0.40          —                MC tilt against airspeed
 angle of attack (deg)       —                  2–5              FW pitch above flight path
-turn rate (deg/s)           5.5–29 ∩ feasible  5.5–29 ∩ feas.   per turn
+turn rate (deg/s)           6–29 ∩ feasible    6–29 ∩ feasible   per turn
 circle radius (m)           12–80              feasible–95      per circle
 wind (m/s)                  0–10               0–10             constant, random direction
 gust σ / wind               0.01–0.03          0.01–0.03        + 0.03 m/s floor
@@ -105,6 +105,8 @@ def validate(spec: SimSpec) -> SimSpec:
 
     if not isinstance(spec.vehicles, int) or not 1 <= spec.vehicles <= 1000:
         bad(f"vehicles must be an integer 1..1000, got {spec.vehicles!r}")
+    if not isinstance(spec.seed, int) or spec.seed < 0:
+        bad(f"seed must be a non-negative integer, got {spec.seed!r}")
     if not (isinstance(spec.duration_s, (int, float)) and math.isfinite(spec.duration_s)
             and 1.0 <= spec.duration_s <= 48 * 3600):
         bad(f"duration must be 1 s .. 48 h, got {spec.duration_s!r}")
@@ -215,7 +217,7 @@ RANGES = {
                        bank_max_deg=(30.0, 45.0), tau_speed=(1.5, 4.0), tau_vz=(0.8, 1.6),
                        tau_turn=(0.3, 0.9), alpha_deg=(2.0, 5.0), radius=(30.0, 95.0)),
 }
-TURN_RATE_DEG_S = (5.5, 29.0)
+TURN_RATE_DEG_S = (6.0, 29.0)
 WIND_M_S = (0.0, 10.0)
 GUST_RATIO = (0.01, 0.03)
 SENSOR_RANGES = dict(

@@ -1,0 +1,1 @@
+"""Benchmarks: they print figures and never fail a build on a timing."""

@@ -1,0 +1,188 @@
+"""``uavmon bench service``: the whole service under a simulated fleet, on loopback.
+
+For each fleet size it starts ``uavmon run`` worker processes (real MAVSDK, real Zenoh,
+a real SQLite file each; ``--per-worker`` vehicles per worker), replays a pre-generated
+simulator stream to them over UDP in real time at 10 Hz, subscribes to every prediction
+with a separate Zenoh session, and reports: vehicles served, position updates sent and
+processed per second, receipt-to-publish latency p50 / p99 (measured inside the service
+from the moment a sample was received to the moment its prediction was put on Zenoh),
+MAVSDK callback drops and inbox drops, CPU (cores used, summed over workers) and peak RSS.
+It prints a table and writes it as JSON. It never fails on a timing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+DEFAULT_SIZES = (1, 10, 50, 100, 200)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--vehicles", type=int, nargs="+", default=list(DEFAULT_SIZES), metavar="N")
+    p.add_argument("--duration", type=float, default=20.0, metavar="S", help="measured seconds per size")
+    p.add_argument("--per-worker", type=int, default=100, metavar="N",
+                   help="vehicles per uavmon run worker process (default 100)")
+    p.add_argument("--rate", type=float, default=10.0, metavar="HZ")
+    p.add_argument("--out", default="bench-service.json", metavar="FILE")
+    p.add_argument("--seed", type=int, default=7)
+
+
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _datagrams(n: int, duration_s: float, rate_hz: float, seed: int):
+    """[(t_offset_s, system_id, bytes)] grouped per vehicle and tick, and position updates sent."""
+    from ..sim import SensorSpec, SimSpec, simulate
+
+    spec = SimSpec(vehicles=n, seed=seed, duration_s=duration_s + 3.0, rate_hz=rate_hz,
+                   sensors=SensorSpec(dropouts=False))
+    messages, _ = simulate(spec)
+    ticks: dict[tuple[int, int], bytearray] = defaultdict(bytearray)
+    t0 = None
+    positions = 0
+    for t, sid, data in messages:
+        t0 = t if t0 is None else t0
+        ticks[(int((t - t0) * rate_hz), sid)] += data
+        if data[0] == 0xFD and data[7] == 33 and data[8] == 0 and data[9] == 0:
+            positions += 1
+    out = sorted((k / rate_hz, sid, bytes(d)) for (k, sid), d in ticks.items())
+    return out, positions
+
+
+def _send(datagrams, ports: dict[int, int], stop: threading.Event) -> float:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    start = time.monotonic()
+    for t, sid, data in datagrams:
+        if stop.is_set():
+            break
+        delay = start + t - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        sock.sendto(data, ("127.0.0.1", ports[sid]))
+    sock.close()
+    return time.monotonic() - start
+
+
+def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
+    import psutil
+    import zenoh
+
+    workers = max(1, math.ceil(n / args.per_worker))
+    datagrams, positions_sent = _datagrams(n, args.duration, args.rate, args.seed)
+    procs, ports, zports, reports = [], {}, [], []
+    for w in range(workers):
+        udp, zp = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
+        rep = tmp / f"n{n}-w{w}.json"
+        cmd = [sys.executable, "-m", "monitor.cli", "--log-level", "warning", "run",
+               "--mavlink", f"udpin://127.0.0.1:{udp}", "--zenoh-listen", f"tcp/127.0.0.1:{zp}",
+               "--db", str(tmp / f"n{n}-w{w}.db"), "--report", str(rep)]
+        procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
+        zports.append(zp)
+        reports.append(rep)
+        for sid in range(1 + w * args.per_worker, 1 + min(n, (w + 1) * args.per_worker)):
+            ports[sid] = udp
+    counts: dict[int, int] = defaultdict(int)
+    lock = threading.Lock()
+
+    def on_prediction(sample) -> None:
+        vid = int(str(sample.key_expr).split("/")[-2])
+        with lock:
+            counts[vid] += 1
+
+    sessions, subs = [], []
+    deadline = time.time() + 30
+    for zp in zports:
+        while True:
+            try:
+                zc = zenoh.Config()
+                zc.insert_json5("mode", '"client"')
+                zc.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{zp}"]))
+                zc.insert_json5("scouting/multicast/enabled", "false")
+                s = zenoh.open(zc)
+                break
+            except Exception:
+                if time.time() > deadline:
+                    raise
+                time.sleep(0.3)
+        sessions.append(s)
+        subs.append(s.declare_subscriber("uavmon/vehicle/*/prediction", on_prediction))
+    time.sleep(1.0)
+    ps = [psutil.Process(p.pid) for p in procs]
+    cpu0 = [sum(p.cpu_times()[:2]) for p in ps]
+    peak_rss = [0] * workers
+    stop = threading.Event()
+    t_start = time.monotonic()
+    sender = threading.Thread(target=lambda: _send(datagrams, ports, stop), daemon=True)
+    sender.start()
+    while sender.is_alive():
+        sender.join(0.5)
+        for i, p in enumerate(ps):
+            peak_rss[i] = max(peak_rss[i], p.memory_info().rss)
+    wall = time.monotonic() - t_start
+    time.sleep(1.0)
+    cpu = sum(sum(p.cpu_times()[:2]) - c0 for p, c0 in zip(ps, cpu0))
+    for p in procs:
+        p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+    for sub in subs:
+        sub.undeclare()
+    for s in sessions:
+        s.close()
+    rep = [json.loads(r.read_text()) for r in reports if r.exists()]
+    processed = sum(r["processed"] for r in rep)
+    lat50 = max((r["latency_p50_ms"] for r in rep), default=float("nan"))
+    lat99 = max((r["latency_p99_ms"] for r in rep), default=float("nan"))
+    inbox_drops = sum(c.get("inbox_dropped", 0) for r in rep for c in r["per_vehicle"].values())
+    mavsdk_drops = sum(r["ingest"].get("mavsdk_callbacks_dropped", 0) for r in rep)
+    served = sum(len(r["vehicles"]) for r in rep)
+    return {
+        "vehicles": n, "workers": workers, "served": served,
+        "position_updates_sent_per_s": positions_sent / wall,
+        "updates_processed_per_s": processed / wall,
+        "processed_share": processed / max(1, positions_sent),
+        "predictions_received": sum(counts.values()),
+        "latency_p50_ms": lat50, "latency_p99_ms": lat99,
+        "mavsdk_callback_drops": mavsdk_drops, "inbox_drops": inbox_drops,
+        "cpu_cores": cpu / wall, "peak_rss_mb": sum(peak_rss) / 2 ** 20, "wall_s": wall,
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="uavmon-bench-") as tmp:
+        for n in args.vehicles:
+            row = _one_size(n, args, Path(tmp))
+            rows.append(row)
+            print(f"{n:4d} vehicles, {row['workers']} worker(s): served {row['served']}, "
+                  f"{row['updates_processed_per_s']:7.0f}/{row['position_updates_sent_per_s']:7.0f} updates/s "
+                  f"({100 * row['processed_share']:.1f} %), latency p50 {row['latency_p50_ms']:6.1f} ms "
+                  f"p99 {row['latency_p99_ms']:6.1f} ms, drops mavsdk {row['mavsdk_callback_drops']} "
+                  f"inbox {row['inbox_drops']}, cpu {row['cpu_cores']:.2f} cores, "
+                  f"rss {row['peak_rss_mb']:.0f} MB", flush=True)
+    machine = {"cpus": os.cpu_count(), "python": platform.python_version(),
+               "platform": platform.platform(), "processor": platform.processor() or platform.machine()}
+    Path(args.out).write_text(json.dumps({"machine": machine, "rate_hz": args.rate,
+                                          "duration_s": args.duration, "rows": rows}, indent=1))
+    print(f"written {args.out}")
+    return 0

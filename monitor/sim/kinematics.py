@@ -1,0 +1,363 @@
+"""Vehicle kinematics: commanded segments in, a true flight path at 50 Hz out.
+
+In: a vehicle's ``VehicleParams``, a start ``KinState``, and a planner giving the next
+``Segment`` (commanded state, speed, vertical speed, turn rate or circle) whenever one
+ends. Out: ``KinTrack`` — time, ENU position and velocity, course, ground speed,
+airspeed, bank, and for every step the commanded segment's index, state, time since it
+began and heading turned within it.
+
+The model is an autopilot following ground-track commands through first-order lags:
+
+* speed ``V̇ = (V_cmd − V)/τ_v`` (ground speed for a multicopter, airspeed for a
+  fixed-wing, whose ground speed then follows the wind triangle
+  ``V_g = w_∥ + √(V_a² − w_⊥²)`` along its course);
+* vertical speed ``ż̇ = (vz_cmd − vz)/τ_z``;
+* turning: a multicopter's course rate lags its command, ``ω̇ = (ω_cmd − ω)/τ_ω``; a
+  fixed-wing banks, ``φ̇ = (φ_cmd − φ)/τ_φ`` with ``φ_cmd = atan(V_g ω_cmd / g)`` clipped
+  to its bank limit, and turns at ``ω = g tan φ / V_g`` (coordinated turn);
+* a circle tracks a fixed ground centre (placed a radius to the side of the vehicle when
+  the circle begins) with feed-forward ``V_g/R`` plus a course correction towards the
+  circle, so the orbit stays round in wind.
+
+The integration is a plain loop at ``DT_S`` (a few µs per step, so one hour takes about a
+second); gusts are added afterwards, vectorised, as a band-limited Gauss-Markov
+displacement that the autopilot pulls back (``add_gusts``). ``attitude_and_imu`` derives
+roll, pitch, yaw, body rates and specific force from the path.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from scipy.signal import lfilter
+
+from .spec import STATE_CODE, VehicleParams
+
+DT_S = 0.02
+G_M_S2 = 9.80665
+_TWO_PI = 2.0 * math.pi
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One commanded piece of a mission.
+
+    ``duration_s`` ends level/climb/descent segments (and caps the others); a turn ends
+    when ``turn_deg`` has been turned, a circle after ``turn_deg`` (revolutions × 360).
+    ``turn_rate_rad_s`` is signed, positive clockwise seen from above (course increasing).
+    """
+
+    state: str
+    speed_m_s: float
+    vz_m_s: float = 0.0
+    duration_s: float = math.inf
+    turn_deg: float = 0.0
+    turn_rate_rad_s: float = 0.0
+    radius_m: float = 0.0
+    direction: int = 1  # circle: +1 clockwise, -1 counter-clockwise
+
+
+@dataclass
+class KinState:
+    """The kinematic state handed to the planner (and the start of a flight)."""
+
+    t_s: float
+    e_m: float
+    n_m: float
+    u_m: float
+    course_rad: float
+    speed_m_s: float
+    vz_m_s: float = 0.0
+    turn_rate_rad_s: float = 0.0
+    bank_rad: float = 0.0
+
+
+class Planner(Protocol):
+    def next(self, state: KinState) -> Segment | None:
+        """The segment to fly from ``state`` on; None ends the flight."""
+
+
+@dataclass(frozen=True, eq=False)
+class KinTrack:
+    """The true path at ``DT_S`` steps (arrays of equal length)."""
+
+    t_s: np.ndarray
+    e_m: np.ndarray
+    n_m: np.ndarray
+    u_m: np.ndarray
+    ve_m_s: np.ndarray
+    vn_m_s: np.ndarray
+    vu_m_s: np.ndarray
+    course_rad: np.ndarray       # unwrapped, clockwise from north
+    groundspeed_m_s: np.ndarray
+    bank_rad: np.ndarray         # fixed-wing bank (multicopter: 0)
+    seg_index: np.ndarray
+    state_code: np.ndarray
+    seg_t_s: np.ndarray
+    seg_turned_deg: np.ndarray
+    wind_en_m_s: tuple[float, float]
+    segments: tuple[Segment, ...]
+    seg_start_s: np.ndarray      # start time of each segment
+
+    def at(self, i: int) -> KinState:
+        return KinState(float(self.t_s[i]), float(self.e_m[i]), float(self.n_m[i]),
+                        float(self.u_m[i]), float(self.course_rad[i]),
+                        float(self.groundspeed_m_s[i]))
+
+
+def _wrap_pi(a: float) -> float:
+    return (a + math.pi) % _TWO_PI - math.pi
+
+
+def fly(params: VehicleParams, start: KinState, planner: Planner, duration_s: float,
+        wind_en_m_s: tuple[float, float] | None = None) -> KinTrack:
+    """Integrate the flight from ``start`` for ``duration_s`` (or until the planner stops)."""
+    fixed_wing = params.vehicle_type == "fixed_wing"
+    we, wn = wind_en_m_s if wind_en_m_s is not None else params.wind_en_m_s
+    dt = DT_S
+    k_v = 1.0 - math.exp(-dt / params.tau_speed_s)
+    k_z = 1.0 - math.exp(-dt / params.tau_vz_s)
+    k_w = 1.0 - math.exp(-dt / params.tau_turn_s)
+    bank_max = params.bank_max_rad
+    sin, cos, sqrt, atan, tan, atan2 = math.sin, math.cos, math.sqrt, math.atan, math.tan, math.atan2
+
+    t, e, n, u = start.t_s, start.e_m, start.n_m, start.u_m
+    psi, v, vz = start.course_rad, start.speed_m_s, start.vz_m_s
+    omega, phi = start.turn_rate_rad_s, start.bank_rad
+
+    out_t, out_e, out_n, out_u, out_psi, out_vg, out_vz, out_phi = ([] for _ in range(8))
+    out_seg, out_code, out_segt, out_turn = [], [], [], []
+    segments: list[Segment] = []
+    seg_starts: list[float] = []
+    steps = int(math.ceil(duration_s / dt)) + 1
+
+    seg = None
+    seg_i = -1
+    step = 0
+    while step < steps:
+        if seg is None:
+            state = KinState(t, e, n, u, psi, v, vz, omega, phi)
+            seg = planner.next(state)
+            if seg is None:
+                break
+            segments.append(seg)
+            seg_starts.append(t)
+            seg_i += 1
+            seg_t0, psi0 = t, psi
+            code = STATE_CODE[seg.state]
+            is_circle = seg.state == "circle"
+            is_turn = seg.state == "turn"
+            sgn = seg.direction if is_circle else (1 if seg.turn_rate_rad_s >= 0 else -1)
+            goal = math.radians(seg.turn_deg)
+            if is_circle:
+                side = psi + sgn * math.pi / 2
+                ce, cn = e + seg.radius_m * sin(side), n + seg.radius_m * cos(side)
+                radius = seg.radius_m
+                soft = 0.5 * radius + 10.0
+        # Ground speed along the current course.
+        if fixed_wing:
+            sp, cp = sin(psi), cos(psi)
+            w_par = we * sp + wn * cp
+            w_perp = we * cp - wn * sp
+            vg = w_par + sqrt(max(v * v - w_perp * w_perp, 1.0))
+        else:
+            vg = v
+        # Commanded course rate.
+        if is_circle:
+            re, rn = e - ce, n - cn
+            r = sqrt(re * re + rn * rn)
+            bearing = atan2(re, rn)
+            desired = bearing + sgn * (math.pi / 2 + atan((r - radius) / soft))
+            omega_cmd = sgn * vg / radius + 0.6 * _wrap_pi(desired - psi)
+        elif is_turn:
+            omega_cmd = seg.turn_rate_rad_s
+        else:
+            omega_cmd = 0.0
+        # Record the state at t, then step.
+        seg_t = t - seg_t0
+        out_t.append(t); out_e.append(e); out_n.append(n); out_u.append(u)
+        out_psi.append(psi); out_vg.append(vg); out_vz.append(vz); out_phi.append(phi)
+        out_seg.append(seg_i); out_code.append(code); out_segt.append(seg_t)
+        out_turn.append(abs(psi - psi0))
+        if fixed_wing:
+            phi_cmd = atan(vg * omega_cmd / G_M_S2)
+            if phi_cmd > bank_max:
+                phi_cmd = bank_max
+            elif phi_cmd < -bank_max:
+                phi_cmd = -bank_max
+            phi += (phi_cmd - phi) * k_w
+            omega = G_M_S2 * tan(phi) / max(vg, 1.0)
+        else:
+            omega += (omega_cmd - omega) * k_w
+        v += (seg.speed_m_s - v) * k_v
+        vz += (seg.vz_m_s - vz) * k_z
+        e += vg * sin(psi) * dt
+        n += vg * cos(psi) * dt
+        u += vz * dt
+        psi += omega * dt
+        t += dt
+        step += 1
+        seg_t = t - seg_t0
+        if is_circle or is_turn:
+            if sgn * (psi - psi0) >= goal or seg_t >= seg.duration_s:
+                seg = None
+        elif seg_t >= seg.duration_s - 1e-9:
+            seg = None
+
+    psi_a = np.array(out_psi)
+    vg_a = np.array(out_vg)
+    return KinTrack(
+        t_s=np.array(out_t), e_m=np.array(out_e), n_m=np.array(out_n), u_m=np.array(out_u),
+        ve_m_s=vg_a * np.sin(psi_a), vn_m_s=vg_a * np.cos(psi_a), vu_m_s=np.array(out_vz),
+        course_rad=psi_a, groundspeed_m_s=vg_a, bank_rad=np.array(out_phi),
+        seg_index=np.array(out_seg, dtype=np.int32), state_code=np.array(out_code, np.int8),
+        seg_t_s=np.array(out_segt), seg_turned_deg=np.degrees(np.array(out_turn)),
+        wind_en_m_s=(we, wn), segments=tuple(segments), seg_start_s=np.array(seg_starts),
+    )
+
+
+def transform(track: KinTrack, rotate_rad: float, shift_en_m: tuple[float, float]) -> KinTrack:
+    """The same flight rotated by ``rotate_rad`` (course increases by it) and shifted."""
+    c, s = math.cos(rotate_rad), math.sin(rotate_rad)
+    e = track.e_m * c + track.n_m * s + shift_en_m[0]
+    n = -track.e_m * s + track.n_m * c + shift_en_m[1]
+    ve = track.ve_m_s * c + track.vn_m_s * s
+    vn = -track.ve_m_s * s + track.vn_m_s * c
+    we, wn = track.wind_en_m_s
+    wind = (we * c + wn * s, -we * s + wn * c)
+    return KinTrack(
+        t_s=track.t_s, e_m=e, n_m=n, u_m=track.u_m, ve_m_s=ve, vn_m_s=vn,
+        vu_m_s=track.vu_m_s, course_rad=track.course_rad + rotate_rad,
+        groundspeed_m_s=track.groundspeed_m_s, bank_rad=track.bank_rad,
+        seg_index=track.seg_index, state_code=track.state_code, seg_t_s=track.seg_t_s,
+        seg_turned_deg=track.seg_turned_deg, wind_en_m_s=wind, segments=track.segments,
+        seg_start_s=track.seg_start_s)
+
+
+def rotate_point(e: float, n: float, rotate_rad: float) -> tuple[float, float]:
+    c, s = math.cos(rotate_rad), math.sin(rotate_rad)
+    return e * c + n * s, -e * s + n * c
+
+
+def _first_order(x: np.ndarray, tau_s: float, dt: float) -> np.ndarray:
+    a = math.exp(-dt / tau_s)
+    y, _ = lfilter([1.0 - a], [1.0, -a], x, zi=[a * x[0]])
+    return y
+
+
+def gust_displacement(rng: np.random.Generator, n: int, sigma_m_s: float, vertical: bool,
+                      dt: float = DT_S) -> tuple[np.ndarray, np.ndarray]:
+    """A gust's displacement of the path and its velocity, one axis.
+
+    The gust velocity is a Gauss-Markov process (correlation 4 s) smoothed by a 2.5 s lag;
+    the position controller pulls the displacement back with a 4 s time constant:
+    ``δ̇ = g − δ/τ_p``. The number of random draws depends on ``n`` only.
+    """
+    white = rng.standard_normal(n)
+    if sigma_m_s <= 0.0 or n < 2:
+        return np.zeros(n), np.zeros(n)
+    tau_g, tau_smooth, tau_pull = (6.0, 3.0, 4.0) if vertical else (4.0, 2.5, 4.0)
+    a = math.exp(-dt / tau_g)
+    gust, _ = lfilter([sigma_m_s * math.sqrt(1 - a * a)], [1.0, -a], white,
+                      zi=[a * sigma_m_s * white[0]])
+    gust = _first_order(gust, tau_smooth, dt)
+    gust -= gust[0]  # start from the undisturbed path
+    b = 1.0 - dt / tau_pull
+    disp, _ = lfilter([dt], [1.0, -b], gust, zi=[0.0])
+    vel = np.empty(n)
+    vel[1:] = np.diff(disp) / dt
+    vel[0] = vel[1]
+    return disp, vel
+
+
+def add_gusts(track: KinTrack, rng: np.random.Generator, sigma_m_s: float) -> KinTrack:
+    """The path with gust displacements added on all three axes."""
+    n = len(track.t_s)
+    de, dve = gust_displacement(rng, n, sigma_m_s, False)
+    dn, dvn = gust_displacement(rng, n, sigma_m_s, False)
+    du, dvu = gust_displacement(rng, n, min(0.3 * sigma_m_s, 0.06), True)
+    return KinTrack(
+        t_s=track.t_s, e_m=track.e_m + de, n_m=track.n_m + dn, u_m=track.u_m + du,
+        ve_m_s=track.ve_m_s + dve, vn_m_s=track.vn_m_s + dvn, vu_m_s=track.vu_m_s + dvu,
+        course_rad=track.course_rad, groundspeed_m_s=track.groundspeed_m_s,
+        bank_rad=track.bank_rad, seg_index=track.seg_index, state_code=track.state_code,
+        seg_t_s=track.seg_t_s, seg_turned_deg=track.seg_turned_deg,
+        wind_en_m_s=track.wind_en_m_s, segments=track.segments,
+        seg_start_s=track.seg_start_s)
+
+
+@dataclass(frozen=True, eq=False)
+class Dynamics:
+    """Attitude, body rates, specific force and air data along a ``KinTrack``."""
+
+    roll_rad: np.ndarray
+    pitch_rad: np.ndarray
+    yaw_rad: np.ndarray          # unwrapped, clockwise from north
+    p_rad_s: np.ndarray
+    q_rad_s: np.ndarray
+    r_rad_s: np.ndarray
+    fx_m_s2: np.ndarray          # specific force, body FRD axes
+    fy_m_s2: np.ndarray
+    fz_m_s2: np.ndarray
+    airspeed_m_s: np.ndarray
+    throttle_pct: np.ndarray
+
+
+def attitude_and_imu(track: KinTrack, params: VehicleParams) -> Dynamics:
+    """Derive attitude and IMU quantities from the path (vectorised).
+
+    Multicopter: the thrust vector balances gravity, the path's acceleration and a linear
+    drag on the air-relative velocity, and the yaw follows the course. Fixed-wing: roll is
+    the bank of the kinematics, yaw the air-relative heading (crab into the wind), pitch
+    the air-relative flight-path angle plus the angle of attack.
+    """
+    dt = DT_S
+    ve, vn, vu = track.ve_m_s, track.vn_m_s, track.vu_m_s
+    # Smooth accelerations a little: a real airframe does not jerk step to step.
+    ae = _first_order(np.gradient(ve, dt), 0.15, dt)
+    an = _first_order(np.gradient(vn, dt), 0.15, dt)
+    au = _first_order(np.gradient(vu, dt), 0.15, dt)
+    we, wn = track.wind_en_m_s
+    va_e, va_n, va_u = ve - we, vn - wn, vu
+    airspeed = np.sqrt(va_e ** 2 + va_n ** 2 + va_u ** 2)
+    if params.vehicle_type == "fixed_wing":
+        yaw = np.unwrap(np.arctan2(va_e, va_n))
+        roll = track.bank_rad.copy()
+        pitch = np.arctan2(va_u, np.hypot(va_e, va_n)) + params.alpha_rad
+        throttle = np.clip(45.0 + 8.0 * vu + 1.5 * (airspeed - params.cruise_speed_m_s),
+                           0.0, 100.0)
+    else:
+        yaw = track.course_rad.copy()
+        k = params.drag_per_s
+        # Thrust per unit mass (ENU) = a + drag·v_air + g·ẑ; express in NED.
+        f_n = an + k * va_n
+        f_e = ae + k * va_e
+        f_d = -(au + k * va_u + G_M_S2)
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        f_x = cy * f_n + sy * f_e
+        f_y = -sy * f_n + cy * f_e
+        norm = np.sqrt(f_x ** 2 + f_y ** 2 + f_d ** 2)
+        roll = np.arcsin(np.clip(f_y / norm, -1.0, 1.0))
+        pitch = np.arctan2(-f_x, -f_d)
+        throttle = np.clip(100.0 * norm / (2.0 * G_M_S2), 0.0, 100.0)
+    droll, dpitch, dyaw = (np.gradient(a, dt) for a in (roll, pitch, yaw))
+    sr, cr = np.sin(roll), np.cos(roll)
+    sp, cp = np.sin(pitch), np.cos(pitch)
+    p = droll - dyaw * sp
+    q = dpitch * cr + dyaw * cp * sr
+    r = -dpitch * sr + dyaw * cp * cr
+    # Specific force (a − g) in NED, then into body axes with R = Rz(ψ)Ry(θ)Rx(φ).
+    s_n, s_e, s_d = an, ae, -au - G_M_S2
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    x1 = cy * s_n + sy * s_e           # undo yaw
+    y1 = -sy * s_n + cy * s_e
+    z1 = s_d
+    x2 = cp * x1 - sp * z1             # undo pitch
+    z2 = sp * x1 + cp * z1
+    fx = x2
+    fy = cr * y1 + sr * z2             # undo roll
+    fz = -sr * y1 + cr * z2
+    return Dynamics(roll, pitch, yaw, p, q, r, fx, fy, fz, airspeed, throttle)

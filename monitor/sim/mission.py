@@ -1,0 +1,445 @@
+"""Missions: random sequences of the five flight states, and the geofence scenarios.
+
+In: a vehicle's ``VehicleParams``, a seeded generator, the parameter set (train/test)
+and for scenarios the exclusion zone ``(e_m, n_m, radius_m)`` about home. Out: planners
+(``RandomPlanner``, ``ScriptedPlanner``) that hand ``kinematics.fly`` its segments, and
+``plan_flight`` which returns the finished ``KinTrack`` of one vehicle.
+
+The states, as the classifier is scored against them (their commanded segments):
+climb vz ≥ +1 m/s on a straight track (commanded ≥ 1.2 m/s); descent vz ≤ −1 m/s;
+level |vz| < 0.3 m/s, straight; turn: level, 30–180° (drawn 35–170°) at 5–30°/s between
+straight legs; circle: level, ≥ 1 revolution (drawn 1.05–2.5) about a fixed centre,
+radius 10–100 m. A turn or circle is always preceded and followed by a straight segment;
+climb and descent never follow each other directly. Random missions stay between the
+type's minimum and maximum altitude (≥ 30 m AGL for multicopters, 60 m for fixed-wing) and
+turn back towards home beyond 1.2 km (multicopter) or 2 km (fixed-wing).
+
+Scenarios (each vehicle approaches the zone from its own random bearing, the flight
+starting at least 15 s of flight from the zone; after the scripted part the random
+mission continues but keeps ≥ 40 m from the zone's edge):
+
+* ``breach``: a level approach (straight, or with a 40–120° turn on the way) crossing the
+  zone along a chord at a lateral offset of up to 0.6 R, entering 20–35 s after the final
+  leg begins, then out the other side.
+* ``nearmiss``: passes 18–36 m outside the edge: straight, after a turn, or circling beside
+  the zone (the closest point of the orbit 18–36 m outside the edge).
+* ``return``: a straight approach towards the zone, then a 150–180° turn back whose
+  closest point is 6–14 m outside the edge, and away.
+* ``level``: one straight level leg for the whole flight.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ConfigError
+from .kinematics import G_M_S2, KinState, KinTrack, Segment, fly, rotate_point, transform
+from .spec import RANGES, TURN_RATE_DEG_S, VehicleParams, draw
+
+#: Margin the random part of a scenario flight keeps from the zone's edge (m).
+KEEP_OUT_MARGIN_M = 40.0
+
+
+def _wrap_pi(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class SegmentMaker:
+    """Draws the segments of one vehicle (turn rates and radii split train/test)."""
+
+    def __init__(self, params: VehicleParams, rng: np.random.Generator, split: str):
+        self.p = params
+        self.rng = rng
+        self.split = split
+        self.fixed_wing = params.vehicle_type == "fixed_wing"
+        self.wind_m_s = math.hypot(*params.wind_en_m_s)
+
+    def cruise(self) -> float:
+        p, r = self.p, self.rng
+        if self.fixed_wing:
+            return max(13.0, p.cruise_speed_m_s * r.uniform(0.92, 1.08))
+        return min(16.0, max(4.5, p.cruise_speed_m_s * r.uniform(0.85, 1.12)))
+
+    def level(self, duration_s: float | None = None, speed: float | None = None) -> Segment:
+        d = self.rng.uniform(5.0, 30.0) if duration_s is None else duration_s
+        s = self.cruise() if speed is None else speed
+        return Segment("level", s, 0.0, d)
+
+    def vertical(self, up: bool, headroom_m: float, speed: float) -> Segment | None:
+        p, r = self.p, self.rng
+        rate = (p.climb_rate_m_s if up else p.descent_rate_m_s) * r.uniform(0.8, 1.0)
+        rate = max(rate, 1.2)
+        low = max(10.0, 8.0 * rate)
+        dh = r.uniform(low, max(low, 60.0))
+        if headroom_m < low:
+            return None
+        dh = min(dh, headroom_m)
+        return Segment("climb" if up else "descent", speed, rate if up else -rate, dh / rate)
+
+    def max_turn_rate(self, speed: float) -> float:
+        """Largest course rate (rad/s) the vehicle flies at ``speed`` (ground or air)."""
+        if self.fixed_wing:
+            vg_max = speed + self.wind_m_s
+            return G_M_S2 * math.tan(0.85 * self.p.bank_max_rad) / vg_max
+        return self.p.lat_accel_max_m_s2 / max(speed, 1.0)
+
+    def turn_rate(self, speed: float) -> float:
+        lo, hi = TURN_RATE_DEG_S
+        hi = min(hi, math.degrees(self.max_turn_rate(speed)))
+        return math.radians(draw(self.rng, lo, max(hi, lo + 0.5), self.split))
+
+    def turn(self, speed: float, angle_deg: float | None = None, sign: int | None = None,
+             ) -> Segment:
+        r = self.rng
+        angle = r.uniform(35.0, 170.0) if angle_deg is None else angle_deg
+        sgn = (1 if r.random() < 0.5 else -1) if sign is None else sign
+        rate = self.turn_rate(speed)
+        return Segment("turn", speed, 0.0, 2.0 * math.radians(angle) / rate + 10.0,
+                       angle, sgn * rate)
+
+    def circle_pair(self, direction: int | None = None, revs: float | None = None,
+                    ) -> tuple[Segment, Segment]:
+        """A level run-in at the orbit's speed, then the circle."""
+        p, r = self.p, self.rng
+        revs = r.uniform(1.05, 2.5) if revs is None else revs
+        direction = (1 if r.random() < 0.5 else -1) if direction is None else direction
+        if self.fixed_wing:
+            k = G_M_S2 * math.tan(0.8 * p.bank_max_rad)
+            va = max(13.0, p.cruise_speed_m_s * r.uniform(0.8, 1.0))
+            r_min = (va + self.wind_m_s) ** 2 / k
+            hi = RANGES["fixed_wing"]["radius"][1]
+            if r_min > hi - 5.0:
+                va = max(13.0, math.sqrt(k * (hi - 5.0)) - self.wind_m_s)
+                r_min = (va + self.wind_m_s) ** 2 / k
+            lo = min(max(r_min, RANGES["fixed_wing"]["radius"][0]), hi - 5.0)
+            radius = draw(r, lo, hi, self.split)
+            speed = va
+            vg_min = max(va - self.wind_m_s, 3.0)
+        else:
+            lo, hi = RANGES["multicopter"]["radius"]
+            radius = draw(r, lo, hi, self.split)
+            speed = max(3.0, min(self.cruise(), math.sqrt(0.8 * p.lat_accel_max_m_s2 * radius)))
+            vg_min = speed
+        run_in = Segment("level", speed, 0.0, max(4.0, 3.0 * p.tau_speed_s + 1.0))
+        cap = 1.5 * revs * 2.0 * math.pi * radius / vg_min + 30.0
+        circle = Segment("circle", speed, 0.0, cap, 360.0 * revs, 0.0, radius, direction)
+        return run_in, circle
+
+
+class RandomPlanner:
+    """A random mission of the five states (see the module docstring for its rules).
+
+    ``keep_out`` = (e_m, n_m, radius_m) is a disk the mission does not enter: a straight
+    leg that would pass inside it is replaced by a turn away, a circle that would overlap
+    it turns the other way or is skipped.
+    """
+
+    def __init__(self, params: VehicleParams, rng: np.random.Generator, split: str,
+                 keep_out: tuple[float, float, float] | None = None, home_return: bool = True):
+        self.maker = SegmentMaker(params, rng, split)
+        self.p = params
+        self.rng = rng
+        self.keep_out = keep_out
+        self.home_return = home_return
+        self.prev: str | None = None
+        self.pending: deque[Segment] = deque()
+
+    def _emit(self, seg: Segment) -> Segment:
+        self.prev = seg.state
+        return seg
+
+    def _straight_hits_keep_out(self, st: KinState, length_m: float) -> bool:
+        if self.keep_out is None:
+            return False
+        ce, cn, radius = self.keep_out
+        de, dn = math.sin(st.course_rad), math.cos(st.course_rad)
+        re, rn = ce - st.e_m, cn - st.n_m
+        along = min(max(re * de + rn * dn, 0.0), length_m)
+        return math.hypot(re - along * de, rn - along * dn) < radius
+
+    def _turn_away(self, st: KinState, speed: float) -> Segment:
+        ce, cn, _ = self.keep_out  # type: ignore[misc]
+        away = math.atan2(st.e_m - ce, st.n_m - cn)
+        diff = _wrap_pi(away - st.course_rad)
+        angle = min(170.0, max(35.0, abs(math.degrees(diff))))
+        return self.maker.turn(speed, angle, 1 if diff >= 0 else -1)
+
+    def _circle_fits(self, st: KinState, circle: Segment, direction: int) -> bool:
+        if self.keep_out is None:
+            return True
+        ce, cn, radius = self.keep_out
+        side = st.course_rad + direction * math.pi / 2
+        oe = st.e_m + circle.radius_m * math.sin(side)
+        on = st.n_m + circle.radius_m * math.cos(side)
+        # The run-in moves the vehicle on before the orbit starts; allow for it.
+        run = circle.speed_m_s * 12.0 + 20.0
+        return math.hypot(oe - ce, on - cn) > radius + 1.5 * circle.radius_m + run
+
+    def next(self, st: KinState) -> Segment | None:
+        if self.pending:
+            return self._emit(self.pending.popleft())
+        m, r, p = self.maker, self.rng, self.p
+        speed = m.cruise()
+        prev = self.prev
+        if prev in ("turn", "circle", None):
+            choices = ["level", "climb", "descent"]
+            weights = [0.5, 0.25, 0.25]
+        elif prev in ("climb", "descent"):
+            choices = ["level", "turn", "circle"]
+            weights = [0.5, 0.3, 0.2]
+        else:
+            choices = ["climb", "descent", "turn", "circle"]
+            weights = [0.2, 0.2, 0.3, 0.3]
+        pick = choices[int(r.choice(len(choices), p=np.array(weights) / sum(weights)))]
+        straight_prev = prev in ("level", "climb", "descent")
+        # Head for home when far out (only from a straight leg: turns need straight legs).
+        dist_home = math.hypot(st.e_m, st.n_m)
+        if self.home_return and straight_prev and dist_home > p.max_home_m:
+            bearing = math.atan2(-st.e_m, -st.n_m)
+            diff = _wrap_pi(bearing - st.course_rad)
+            if abs(math.degrees(diff)) > 30.0:
+                angle = min(170.0, max(35.0, abs(math.degrees(diff))))
+                return self._emit(m.turn(speed, angle, 1 if diff >= 0 else -1))
+            pick = "level"
+        if pick == "circle":
+            direction = 1 if r.random() < 0.5 else -1
+            run_in, circle = m.circle_pair(direction)
+            if not self._circle_fits(st, circle, direction):
+                circle = Segment(circle.state, circle.speed_m_s, 0.0, circle.duration_s,
+                                 circle.turn_deg, 0.0, circle.radius_m, -direction)
+                if not self._circle_fits(st, circle, -direction):
+                    pick = "level"
+            if pick == "circle":
+                self.pending.append(circle)
+                return self._emit(run_in)
+        if pick == "turn":
+            if self.keep_out is not None and straight_prev \
+                    and self._straight_hits_keep_out(st, 300.0):
+                return self._emit(self._turn_away(st, speed))
+            return self._emit(m.turn(speed))
+        seg: Segment | None = None
+        if pick == "climb":
+            seg = m.vertical(True, p.max_alt_m - st.u_m, speed)
+        elif pick == "descent":
+            seg = m.vertical(False, st.u_m - p.min_alt_m, speed)
+        if seg is None:
+            seg = m.level(speed=speed)
+        if self.keep_out is not None and prev not in ("turn", "circle", None) \
+                and self._straight_hits_keep_out(st, seg.speed_m_s * seg.duration_s + 60.0):
+            return self._emit(self._turn_away(st, speed))
+        return self._emit(seg)
+
+
+class ScriptedPlanner:
+    """A fixed list of segments, then (optionally) another planner."""
+
+    def __init__(self, segments: list[Segment], then: RandomPlanner | None = None):
+        self.segments = deque(segments)
+        self.then = then
+
+    def next(self, st: KinState) -> Segment | None:
+        if self.segments:
+            seg = self.segments.popleft()
+            if self.then is not None:
+                self.then.prev = seg.state
+            return seg
+        return self.then.next(st) if self.then is not None else None
+
+
+# --------------------------------------------------------------------------- scenarios
+
+@dataclass
+class _Script:
+    segments: list[Segment]
+    anchor_seg: int          # index of the segment the placement refers to
+    anchor_offset_s: float   # time into that segment of the reference point
+    kind: str                # breach | pass | circle | return
+    distance_m: float        # target closest distance outside the edge (pass/circle/return)
+    lateral_frac: float      # breach chord offset / return lateral offset, × R
+
+
+def _script(kind: str, m: SegmentMaker, zone_r: float) -> _Script:
+    r = m.rng
+    speed = m.cruise()
+    if kind == "breach":
+        segs: list[Segment] = []
+        if r.random() < 0.5:
+            segs += [m.level(r.uniform(8.0, 15.0), speed),
+                     m.turn(speed, r.uniform(40.0, 120.0))]
+        pre = r.uniform(20.0, 35.0)
+        vg = max(speed - m.wind_m_s, 3.0)
+        cross = (2.0 * zone_r + 40.0) / vg
+        segs.append(m.level(pre + cross + 15.0, speed))
+        return _Script(segs, len(segs) - 1, pre, "breach", 0.0, r.uniform(-0.6, 0.6))
+    if kind == "nearmiss":
+        variant = r.choice(3, p=[0.4, 0.3, 0.3])
+        d = r.uniform(18.0, 36.0)
+        if variant == 2:
+            run_in, circle = m.circle_pair(revs=r.uniform(1.05, 2.0))
+            segs = [m.level(r.uniform(20.0, 30.0), speed), run_in, circle,
+                    m.level(r.uniform(20.0, 30.0), speed)]
+            return _Script(segs, 2, 0.0, "circle", d, 0.0)
+        segs = []
+        if variant == 1:
+            segs += [m.level(r.uniform(8.0, 15.0), speed),
+                     m.turn(speed, r.uniform(40.0, 120.0))]
+        pre = r.uniform(25.0, 40.0)
+        segs.append(m.level(pre + 30.0, speed))
+        return _Script(segs, len(segs) - 1, pre, "pass", d, 1.0 if r.random() < 0.5 else -1.0)
+    if kind == "return":
+        pre = r.uniform(25.0, 40.0)
+        segs = [m.level(pre, speed), m.turn(speed, r.uniform(150.0, 170.0)),
+                m.level(r.uniform(20.0, 30.0), speed)]
+        return _Script(segs, 1, 0.0, "return", r.uniform(6.0, 14.0), r.uniform(-0.3, 0.3))
+    raise ConfigError(f"sim: unknown scenario {kind!r}")
+
+
+def _fit_circle(e: np.ndarray, n: np.ndarray) -> tuple[float, float, float]:
+    """Least-squares (Kåsa) circle through points: centre e, centre n, radius."""
+    a = np.column_stack([2 * e, 2 * n, np.ones_like(e)])
+    sol, *_ = np.linalg.lstsq(a, e ** 2 + n ** 2, rcond=None)
+    ce, cn, c = sol
+    return float(ce), float(cn), float(math.sqrt(c + ce ** 2 + cn ** 2))
+
+
+def _min_dist(track: KinTrack, ce: float, cn: float, stop: int | None = None) -> float:
+    e, n = track.e_m[:stop], track.n_m[:stop]
+    return float(np.min(np.hypot(e - ce, n - cn)))
+
+
+def _place(script: _Script, track: KinTrack, zone: tuple[float, float, float],
+           rng: np.random.Generator) -> tuple[float, tuple[float, float]] | None:
+    """A rotation and shift that put the scripted flight where the scenario wants it."""
+    ce, cn, zr = zone
+    seg_start = track.seg_start_s[script.anchor_seg]
+    i_ref = int(np.searchsorted(track.t_s, seg_start + script.anchor_offset_s))
+    i_ref = min(i_ref, len(track.t_s) - 1)
+    for _ in range(60):
+        bearing = rng.uniform(-math.pi, math.pi)   # course of the reference leg, placed
+        rot = _wrap_pi(bearing - float(track.course_rad[i_ref]))
+        rotated = transform(track, rot, (0.0, 0.0))
+        ue, un = math.sin(bearing), math.cos(bearing)       # along the reference leg
+        ne, nn = un, -ue                                      # to its right
+        qe, qn = float(rotated.e_m[i_ref]), float(rotated.n_m[i_ref])
+        if script.kind == "breach":
+            b = script.lateral_frac * zr
+            back = math.sqrt(zr * zr - b * b)
+            # The reference point lands on the zone edge, at the chord's entry.
+            te, tn = ce - back * ue + b * ne, cn - back * un + b * nn
+            shift = (te - qe, tn - qn)
+            placed = transform(track, rot, shift)
+            inside = np.hypot(placed.e_m[:i_ref] - ce, placed.n_m[:i_ref] - cn) < zr - 0.01
+            if inside.any():
+                continue
+        else:
+            if script.kind == "circle":
+                i0 = int(np.searchsorted(track.t_s, seg_start + 6.0))
+                i1 = int(np.searchsorted(track.t_s, track.seg_start_s[script.anchor_seg + 1]))
+                qe, qn, _ = _fit_circle(rotated.e_m[i0:i1], rotated.n_m[i0:i1])
+                ang = rng.uniform(-math.pi, math.pi)
+                de, dn = math.sin(ang), math.cos(ang)
+                base_e, base_n = ce, cn
+            elif script.kind == "pass":
+                de, dn = script.lateral_frac * ne, script.lateral_frac * nn
+                base_e, base_n = ce, cn
+            else:  # return: come in along the leg, offset laterally
+                de, dn = -ue, -un
+                b = script.lateral_frac * zr
+                base_e, base_n = ce + b * ne, cn + b * nn
+            target = zr + script.distance_m
+
+            def gap(dist: float) -> float:
+                sh = (base_e + dist * de - qe, base_n + dist * dn - qn)
+                return _min_dist(transform(rotated, 0.0, sh), ce, cn) - target
+
+            lo, hi = 0.0, 4000.0
+            if gap(hi) < 0.0:
+                continue
+            for _ in range(40):
+                mid = 0.5 * (lo + hi)
+                if gap(mid) < 0.0:
+                    lo = mid
+                else:
+                    hi = mid
+            shift_r = (base_e + hi * de - qe, base_n + hi * dn - qn)
+            placed = transform(rotated, 0.0, shift_r)
+            shift = shift_r
+            # Combined transform: rotate then shift (rotation about the origin).
+        start_gap = math.hypot(placed.e_m[0] - ce, placed.n_m[0] - cn) - zr
+        if start_gap < 15.0 * max(float(track.groundspeed_m_s[0]), 1.0):
+            continue
+        if math.hypot(placed.e_m[0], placed.n_m[0]) > 4000.0:
+            continue
+        return rot, shift
+    return None
+
+
+def start_state(params: VehicleParams, rng: np.random.Generator, near_home_m: float = 200.0,
+                ) -> KinState:
+    radius = near_home_m * math.sqrt(rng.random())
+    ang = rng.uniform(0.0, 2.0 * math.pi)
+    course = rng.uniform(-math.pi, math.pi)
+    alt = rng.uniform(params.min_alt_m + 10.0, params.min_alt_m + 60.0)
+    speed = params.cruise_speed_m_s
+    return KinState(0.0, radius * math.sin(ang), radius * math.cos(ang), alt, course, speed)
+
+
+def plan_flight(params: VehicleParams, rng: np.random.Generator, split: str,
+                scenario: str, duration_s: float,
+                zone: tuple[float, float, float]) -> tuple[KinTrack, dict]:
+    """Fly one vehicle's mission; returns its true path (before gusts) and a summary."""
+    start = start_state(params, rng)
+    end_s = duration_s + 1.0
+    if scenario == "random":
+        planner = RandomPlanner(params, rng, split)
+        return fly(params, start, planner, end_s), {}
+    maker = SegmentMaker(params, rng, split)
+    if scenario == "level":
+        seg = Segment("level", maker.cruise(), 0.0, math.inf)
+        return fly(params, start, ScriptedPlanner([seg]), end_s), {}
+    ce, cn, zr = zone
+    for _attempt in range(8):
+        script = _script(scenario, maker, zr)
+        scripted = fly(params, KinState(0.0, 0.0, 0.0, start.u_m, 0.0, start.speed_m_s),
+                       ScriptedPlanner(list(script.segments)), end_s + 600.0)
+        placement = _place(script, scripted, zone, rng)
+        if placement is not None:
+            break
+    else:
+        raise ConfigError(f"sim: cannot place a {scenario} flight for zone {zone!r}")
+    rot, shift = placement
+    e0, n0 = rotate_point(0.0, 0.0, rot)
+    placed_start = KinState(0.0, e0 + shift[0], n0 + shift[1], start.u_m, rot, start.speed_m_s)
+    wind = _placed_wind(params, rot)
+    keep_out = (ce, cn, zr + KEEP_OUT_MARGIN_M)
+    n_script = len(script.segments)
+    best = None
+    for attempt in range(6):
+        suffix_rng = np.random.default_rng([int(rng.integers(2 ** 31)), attempt])
+        suffix = RandomPlanner(params, suffix_rng, split, keep_out=keep_out)
+        track = fly(params, placed_start, ScriptedPlanner(list(script.segments), suffix),
+                    end_s, wind_en_m_s=wind)
+        after = track.seg_index >= n_script
+        gap = np.hypot(track.e_m[after] - ce, track.n_m[after] - cn) - zr
+        ok = not after.any() or float(gap.min()) >= KEEP_OUT_MARGIN_M - 5.0
+        if ok:
+            best = track
+            break
+        if best is None:
+            best = track
+    assert best is not None
+    scripted_end = (float(best.seg_start_s[n_script]) if len(best.seg_start_s) > n_script
+                    else float(best.t_s[-1]))
+    return best, {"scripted_end_s": scripted_end, "rotation_rad": rot}
+
+
+def _placed_wind(params: VehicleParams, rot: float) -> tuple[float, float]:
+    """The wind, rotated with the placement, so that the placed flight equals the
+    scripted one moved rigidly (the wind triangle turns with the path)."""
+    we, wn = params.wind_en_m_s
+    c, s = math.cos(rot), math.sin(rot)
+    return (we * c + wn * s, -we * s + wn * c)

@@ -1,0 +1,139 @@
+"""The truth sidecar: what each vehicle really did at every position message.
+
+In: a vehicle's true path (``KinTrack``), the GLOBAL_POSITION_INT stream that was
+scheduled, and the home frame. Out: a ``TruthTrack`` (one row per scheduled
+GLOBAL_POSITION_INT, whether the link delivered it or not), and its CSV form
+(``write_truth_csv`` / ``read_truth``).
+
+``state`` is the commanded segment's flight state; ``seg_index`` counts segments from 0,
+``seg_t_s`` is the time since the segment began and ``seg_turned_deg`` the course turned
+since then (absolute), so scorers can leave out the seconds after a change of state
+(``spec.SETTLE_S`` covers the slowest lag). ``sent`` is 1 where the message was sent
+intact, 2 where it was sent with a bad field or without a fix, 0 where it was lost.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError, LogFormatError
+from ..geo import LocalFrame
+from ..messages import FLIGHT_STATES
+from .kinematics import KinTrack
+
+CSV_COLUMNS = ("system_id", "vehicle_type", "t_unix_s", "lat_deg", "lon_deg", "alt_m",
+               "e_m", "n_m", "u_m", "ve_m_s", "vn_m_s", "vu_m_s",
+               "state", "seg_index", "seg_t_s", "seg_turned_deg", "sent")
+_FORMATS = {"t_unix_s": "{:.6f}", "lat_deg": "{:.9f}", "lon_deg": "{:.9f}", "alt_m": "{:.4f}",
+            "e_m": "{:.4f}", "n_m": "{:.4f}", "u_m": "{:.4f}", "ve_m_s": "{:.4f}",
+            "vn_m_s": "{:.4f}", "vu_m_s": "{:.4f}", "seg_t_s": "{:.3f}",
+            "seg_turned_deg": "{:.3f}"}
+
+
+@dataclass(frozen=True, eq=False)
+class TruthTrack:
+    """Per vehicle, one row per GLOBAL_POSITION_INT scheduled (at ``rate_hz``)."""
+
+    system_id: int
+    vehicle_type: str
+    t_unix_s: np.ndarray
+    lat_deg: np.ndarray
+    lon_deg: np.ndarray
+    alt_m: np.ndarray          # AMSL
+    e_m: np.ndarray            # true ENU about home
+    n_m: np.ndarray
+    u_m: np.ndarray
+    ve_m_s: np.ndarray
+    vn_m_s: np.ndarray
+    vu_m_s: np.ndarray
+    state: np.ndarray          # str array of FLIGHT_STATES
+    seg_index: np.ndarray
+    seg_t_s: np.ndarray
+    seg_turned_deg: np.ndarray
+    sent: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.t_unix_s)
+
+
+def make_truth(system_id: int, vehicle_type: str, track: KinTrack, t_s: np.ndarray,
+               sent: np.ndarray, frame: LocalFrame, start_unix_s: float) -> TruthTrack:
+    """Sample the true path at the scheduled position-message times ``t_s``."""
+    interp = lambda a: np.interp(t_s, track.t_s, a)  # noqa: E731
+    e, n, u = interp(track.e_m), interp(track.n_m), interp(track.u_m)
+    lat, lon, alt = frame.to_geodetic(e, n, u)
+    step = np.clip(np.searchsorted(track.t_s, t_s, side="right") - 1, 0, len(track.t_s) - 1)
+    seg = track.seg_index[step]
+    first_step = np.searchsorted(track.t_s, track.seg_start_s - 1e-9)
+    seg_t = t_s - track.seg_start_s[seg]
+    turned = np.degrees(np.abs(interp(track.course_rad) - track.course_rad[first_step[seg]]))
+    states = np.array(FLIGHT_STATES)[track.state_code[step]]
+    return TruthTrack(
+        system_id=system_id, vehicle_type=vehicle_type, t_unix_s=start_unix_s + t_s,
+        lat_deg=lat, lon_deg=lon, alt_m=alt, e_m=e, n_m=n, u_m=u,
+        ve_m_s=interp(track.ve_m_s), vn_m_s=interp(track.vn_m_s), vu_m_s=interp(track.vu_m_s),
+        state=states, seg_index=seg.astype(np.int64), seg_t_s=seg_t, seg_turned_deg=turned,
+        sent=sent.astype(np.int8))
+
+
+def truth_path(path: str) -> str:
+    return path if path.endswith(".truth.csv") else path + ".truth.csv"
+
+
+def write_truth_csv(path: str, truths: list[TruthTrack]) -> None:
+    """Write every vehicle's rows (vehicle by vehicle, in time order) to ``path``."""
+    with open(path, "w", newline="") as f:
+        f.write(",".join(CSV_COLUMNS) + "\n")
+        for tr in truths:
+            cols = []
+            for name in CSV_COLUMNS:
+                if name == "system_id":
+                    cols.append([str(tr.system_id)] * len(tr))
+                elif name == "vehicle_type":
+                    cols.append([tr.vehicle_type] * len(tr))
+                elif name == "sent":
+                    values = tr.sent if tr.sent is not None else np.ones(len(tr), np.int8)
+                    cols.append([str(v) for v in values.tolist()])
+                elif name in _FORMATS:
+                    fmt = _FORMATS[name].format
+                    cols.append([fmt(v) for v in getattr(tr, name).tolist()])
+                else:
+                    cols.append([str(v) for v in getattr(tr, name).tolist()])
+            f.writelines(",".join(row) + "\n" for row in zip(*cols))
+
+
+def read_truth(path: str) -> list[TruthTrack]:
+    """Read a truth sidecar back (give the ``.truth.csv`` or the ``.tlog`` path)."""
+    p = truth_path(path)
+    if not os.path.exists(p):
+        raise InputError(f"no truth file {p}")
+    with open(p, newline="") as f:
+        reader = csv.reader(f)
+        try:
+            header = next(reader)
+        except StopIteration:
+            raise LogFormatError(f"{p}: empty truth file") from None
+        missing = [c for c in CSV_COLUMNS[:-1] if c not in header]
+        if missing:
+            raise LogFormatError(f"{p}: not a truth file (missing {', '.join(missing)})")
+        rows = list(reader)
+    idx = {name: header.index(name) for name in header}
+    by_vehicle: dict[int, list[list[str]]] = {}
+    for row in rows:
+        by_vehicle.setdefault(int(row[idx["system_id"]]), []).append(row)
+    out = []
+    float_cols = ("t_unix_s", "lat_deg", "lon_deg", "alt_m", "e_m", "n_m", "u_m",
+                  "ve_m_s", "vn_m_s", "vu_m_s", "seg_t_s", "seg_turned_deg")
+    for sid, vrows in by_vehicle.items():
+        cols = list(zip(*vrows))
+        get = lambda name: cols[idx[name]]  # noqa: E731
+        kw = {name: np.array(get(name), dtype=float) for name in float_cols}
+        out.append(TruthTrack(
+            system_id=sid, vehicle_type=vrows[0][idx["vehicle_type"]],
+            state=np.array(get("state")), seg_index=np.array(get("seg_index"), dtype=np.int64),
+            sent=(np.array(get("sent"), dtype=np.int8) if "sent" in idx else None), **kw))
+    return out

@@ -1,0 +1,231 @@
+"""State-aware prediction, the service's default predictor (the paper's claim, §IV–V).
+
+In: the vehicle's ``Track`` and the recognised flight state. Out: a ``PredictedPath``
+whose centres are a state- and horizon-dependent weighted combination of a few simple
+motion models, and whose ``sigma_m`` is a per-state, per-horizon training RMS error scaled
+by the vehicle's current fit residual and speed.
+
+The recognised state chooses the models' parameters and weights them:
+
+* **Kinematics** come from ``plugins.kalman.estimate_kinematics`` over a window that
+  depends on the state (short where a manoeuvre may begin, long in an orbit where a
+  steady turn rate is best averaged).
+* Horizontal candidates: ``cv`` (straight on), ``ct`` (the current turn rate held: an
+  arc), ``ct_fade`` (the turn rate fading with time constant ``fade_s``: a turn that
+  will end), ``orbit`` (for an orbit in progress: a circle fitted to the positions of the
+  current turning episode once it has turned more than ``orbit_min_turn_deg``, travelled
+  at the current angular rate; otherwise the same as ``ct``).
+* Vertical candidates: ``vz`` (the current vertical speed held), ``vz_fade`` (fading
+  with ``fade_s``), ``hold`` (level off now).
+* Centre at horizon h: ``Σ_m w_h[state, h, m] c_m(h)`` and likewise vertically, with
+  weights summing to one, fitted by least squares on training flights (``uavmon train
+  predictors``) per recognised state and horizon and shipped in
+  ``monitor/models/predictors.npz``; without that file, ``DEFAULT_WEIGHTS`` below
+  (the straight states go straight, turns fade, orbits orbit).
+
+``state_aware=False`` uses the weights fitted on every state together (the "without
+state recognition" variant measured by ``uavmon evaluate prediction``).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from monitor.errors import ModelFileError
+from monitor.messages import FLIGHT_STATES
+from monitor.protocols import PredictedPath
+from monitor.track import Track
+from plugins.bpnet import DEFAULT_MODEL_PATH, load_predictor_models
+from plugins.kalman import Kinematics, arc_displacements, estimate_kinematics
+
+H_MODELS = ("cv", "ct", "ct_fade", "orbit")
+V_MODELS = ("vz", "vz_fade", "hold")
+WEIGHT_KEYS = FLIGHT_STATES + ("any",)
+#: Horizons the weight tables are given at; other horizons are interpolated.
+WEIGHT_HORIZONS_S = tuple(round(0.5 * k, 1) for k in range(1, 21))
+
+#: Kinematics window per state (s).
+DEFAULT_WINDOWS_S = {"climb": 2.0, "level": 2.0, "circle": 4.0, "turn": 2.0, "descent": 2.0, "any": 2.5}
+
+
+def _default_weights() -> tuple[np.ndarray, np.ndarray]:
+    n_s, n_h = len(WEIGHT_KEYS), len(WEIGHT_HORIZONS_S)
+    wh = np.zeros((n_s, n_h, len(H_MODELS)))
+    wv = np.zeros((n_s, n_h, len(V_MODELS)))
+    for i, s in enumerate(WEIGHT_KEYS):
+        if s == "circle":
+            wh[i, :, H_MODELS.index("orbit")] = 1.0
+        elif s == "turn":
+            wh[i, :, H_MODELS.index("ct_fade")] = 1.0
+        elif s == "any":
+            wh[i, :, H_MODELS.index("ct")] = 1.0
+        else:
+            wh[i, :, H_MODELS.index("ct_fade")] = 1.0
+        wv[i, :, V_MODELS.index("vz_fade" if s in ("climb", "descent", "any") else "vz")] = 1.0
+    return wh, wv
+
+
+DEFAULT_WEIGHTS = _default_weights()
+#: RMS error (m) per horizon used as the spread shape when no trained table is shipped.
+DEFAULT_RMS_M = np.array([0.5 + 0.15 * h + 0.06 * h * h for h in WEIGHT_HORIZONS_S])
+
+
+# ------------------------------------------------------------------------- pure core
+def fit_circle(points: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Algebraic (Kåsa) least-squares circle through (N, 2) points: centre, radius, RMS."""
+    x, y = points[:, 0], points[:, 1]
+    mx, my = x.mean(), y.mean()
+    u, v = x - mx, y - my
+    a = np.stack([u, v, np.ones_like(u)], axis=1)
+    b = u * u + v * v
+    sol, *_ = np.linalg.lstsq(a, b, rcond=None)
+    cx, cy = sol[0] / 2.0, sol[1] / 2.0
+    r = math.sqrt(max(sol[2] + cx * cx + cy * cy, 0.0))
+    centre = np.array([cx + mx, cy + my])
+    resid = float(np.sqrt(np.mean((np.hypot(x - centre[0], y - centre[1]) - r) ** 2)))
+    return centre, r, resid
+
+
+def fade_integral(taus: np.ndarray, fade_s: float) -> np.ndarray:
+    """``∫₀^τ e^{-u/T} du = T(1 - e^{-τ/T})``."""
+    return fade_s * (1.0 - np.exp(-taus / fade_s))
+
+
+def fading_arc(v_h: np.ndarray, omega: float, taus: np.ndarray, fade_s: float,
+               substeps: int = 4) -> np.ndarray:
+    """(H, 2) displacement of a horizontal velocity whose turn rate fades as ω e^{-τ/T}.
+
+    The course is θ(τ) = θ₀ + ω T (1 − e^{-τ/T}); positions are integrated by the midpoint
+    rule on a grid ``substeps`` times finer than the horizons' spacing."""
+    speed = float(math.hypot(v_h[0], v_h[1]))
+    theta0 = math.atan2(v_h[1], v_h[0])
+    t_max = float(taus[-1])
+    n = max(8, int(math.ceil(t_max / 0.5)) * substeps)
+    edges = np.linspace(0.0, t_max, n + 1)
+    mid = 0.5 * (edges[1:] + edges[:-1])
+    theta = theta0 + omega * fade_integral(mid, fade_s)
+    dt = t_max / n
+    e = np.concatenate([[0.0], np.cumsum(speed * np.cos(theta) * dt)])
+    nn = np.concatenate([[0.0], np.cumsum(speed * np.sin(theta) * dt)])
+    return np.stack([np.interp(taus, edges, e), np.interp(taus, edges, nn)], axis=1)
+
+
+def orbit_path(track: Track, k: Kinematics, taus: np.ndarray, min_turn_rad: float,
+               max_resid_m: float = 3.0) -> np.ndarray | None:
+    """(H, 2) positions along a circle fitted to the current turning episode, or None.
+
+    Used once the vehicle has turned more than ``min_turn_rad`` in one sense: the
+    positions of the last ``min(|turned|, 2π)/|ω|`` seconds are fitted by a circle and
+    the vehicle is moved along it at its current angular rate ω."""
+    if abs(k.turned) < min_turn_rad or abs(k.omega) < math.radians(2.0):
+        return None
+    span_s = min(abs(k.turned), 2.0 * math.pi) / abs(k.omega)
+    rows = track.tail(min(span_s, 60.0))
+    if len(rows) < 8:
+        return None
+    centre, radius, resid = fit_circle(rows[:, 1:3])
+    if not (5.0 < radius < 400.0) or resid > max_resid_m:
+        return None
+    rel = k.p0[0:2] - centre
+    phi0 = math.atan2(rel[1], rel[0])
+    phi = phi0 + k.omega * taus
+    return centre + radius * np.stack([np.cos(phi), np.sin(phi)], axis=1)
+
+
+def candidates(track: Track, k: Kinematics, taus: np.ndarray, fade_s: float = 4.0,
+               orbit_min_turn_deg: float = 200.0) -> tuple[np.ndarray, np.ndarray]:
+    """Horizontal (M_h, H, 2) and vertical (M_v, H) candidate predictions (absolute ENU)."""
+    v_h = k.v[0:2]
+    cv = k.p0[0:2] + taus[:, None] * v_h[None, :]
+    ct = k.p0[0:2] + arc_displacements(v_h, k.omega, taus)
+    ct_fade = k.p0[0:2] + fading_arc(v_h, k.omega, taus, fade_s)
+    orbit = orbit_path(track, k, taus, math.radians(orbit_min_turn_deg))
+    if orbit is None:
+        orbit = ct
+    horiz = np.stack([cv, ct, ct_fade, orbit])
+    u0, vz = k.p0[2], k.v[2]
+    vert = np.stack([u0 + vz * taus, u0 + vz * fade_integral(taus, fade_s), np.full(len(taus), u0)])
+    return horiz, vert
+
+
+def combine(horiz: np.ndarray, vert: np.ndarray, w_h: np.ndarray, w_v: np.ndarray) -> np.ndarray:
+    """(H, 3) centres from candidates and per-horizon weights (H, M_h), (H, M_v)."""
+    e_n = np.einsum("mhj,hm->hj", horiz, w_h)
+    u = np.einsum("mh,hm->h", vert, w_v)
+    return np.concatenate([e_n, u[:, None]], axis=1)
+
+
+# --------------------------------------------------------------------------- plugin
+class StateAwarePredictor:
+    """The service's default predictor (see the module docstring)."""
+
+    name = "state_aware"
+
+    def __init__(self, model: str = "", state_aware: bool = True, fade_s: float | None = None,
+                 orbit_min_turn_deg: float | None = None, use_reported_velocity: bool = True):
+        self.state_aware = state_aware
+        self.use_reported_velocity = use_reported_velocity
+        w_h, w_v = DEFAULT_WEIGHTS
+        self.windows = dict(DEFAULT_WINDOWS_S)
+        rms = np.tile(DEFAULT_RMS_M, (len(WEIGHT_KEYS), 1))
+        self.fade_s, self.orbit_min_turn_deg = 4.0, 200.0
+        self.trained = False
+        models = None
+        if model:
+            models = load_predictor_models(model)
+        elif Path(DEFAULT_MODEL_PATH).is_file():
+            models = load_predictor_models(DEFAULT_MODEL_PATH)
+        if models is not None:
+            hdr, arrays = models["header"], models["arrays"]
+            sa = hdr.get("state_aware")
+            if sa:
+                try:
+                    w_h = arrays["sa__w_h"].astype(float)
+                    w_v = arrays["sa__w_v"].astype(float)
+                    rms = arrays["sa__rms_m"].astype(float)
+                except KeyError as e:
+                    raise ModelFileError(f"{models['path']}: array {e.args[0]} missing") from e
+                want = (len(WEIGHT_KEYS), len(WEIGHT_HORIZONS_S))
+                if (w_h.shape != want + (len(H_MODELS),) or w_v.shape != want + (len(V_MODELS),)
+                        or rms.shape != want):
+                    raise ModelFileError(f"{models['path']}: state-aware weights have the wrong shape")
+                self.windows.update({k: float(v) for k, v in sa.get("windows_s", {}).items()})
+                self.fade_s = float(sa.get("fade_s", self.fade_s))
+                self.orbit_min_turn_deg = float(sa.get("orbit_min_turn_deg", self.orbit_min_turn_deg))
+                self.trained = True
+        if fade_s is not None:
+            self.fade_s = fade_s
+        if orbit_min_turn_deg is not None:
+            self.orbit_min_turn_deg = orbit_min_turn_deg
+        self.w_h, self.w_v, self.rms = w_h, w_v, rms
+        self._wh_grid = np.asarray(WEIGHT_HORIZONS_S)
+
+    def key(self, state: str) -> str:
+        return state if self.state_aware and state in FLIGHT_STATES else "any"
+
+    def kinematics(self, track: Track, state: str) -> Kinematics:
+        return estimate_kinematics(track, self.windows[self.key(state)], self.use_reported_velocity)
+
+    def _weights_at(self, key: str, hs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        i = WEIGHT_KEYS.index(key)
+        if len(hs) == len(self._wh_grid) and np.allclose(hs, self._wh_grid):
+            return self.w_h[i], self.w_v[i], self.rms[i]
+        grid = self._wh_grid
+
+        def interp(table: np.ndarray) -> np.ndarray:
+            return np.stack([np.interp(hs, grid, table[:, m]) for m in range(table.shape[1])], axis=1)
+
+        return interp(self.w_h[i]), interp(self.w_v[i]), np.interp(hs, grid, self.rms[i])
+
+    def predict(self, track: Track, state: str, horizons_s: np.ndarray) -> PredictedPath:
+        hs = np.asarray(horizons_s, dtype=float)
+        key = self.key(state)
+        k = self.kinematics(track, state)
+        horiz, vert = candidates(track, k, hs, self.fade_s, self.orbit_min_turn_deg)
+        w_h, w_v, rms = self._weights_at(key, hs)
+        centres = combine(horiz, vert, w_h, w_v)
+        sigma = np.hypot(rms, k.resid)
+        return PredictedPath(hs, centres, sigma)

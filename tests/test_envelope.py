@@ -1,0 +1,249 @@
+"""The envelope: Givens geometry (formulas 18-24), formula (16), calibration, model files."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from monitor import envelope as env_mod
+from monitor.envelope import (CalibrationTable, Envelope, circle_points, combine_axes,
+                              conformal_quantile, fit_calibration_table, givens_matrix,
+                              leverage_interval_radius, load_calibration,
+                              regression_interval_radius, save_calibration, travel_normals)
+from monitor.errors import ModelFileError
+from monitor.messages import FLIGHT_STATES
+from monitor.protocols import PredictedPath
+from monitor.track import COLUMNS, Track
+
+HORIZONS = np.arange(0.5, 10.01, 0.5)
+
+finite = st.floats(-1e3, 1e3, allow_nan=False)
+vectors = st.tuples(finite, finite, finite).filter(lambda v: math.hypot(*v) > 1e-3)
+
+
+@given(vectors)
+def test_givens_matrix_turns_the_normal_onto_z_and_is_a_rotation(normal):
+    g = givens_matrix(np.array(normal))
+    n = np.array(normal) / np.linalg.norm(normal)
+    assert np.allclose(g @ n, [0.0, 0.0, 1.0], atol=1e-9)
+    assert np.allclose(g @ g.T, np.eye(3), atol=1e-12)
+    assert np.isclose(np.linalg.det(g), 1.0)
+
+
+@given(vectors, st.tuples(finite, finite, finite), st.floats(0.01, 500.0))
+def test_circle_points_lie_orthogonal_to_the_normal_at_the_radius(normal, centre, radius):
+    c = np.array(centre)
+    n = np.array(normal) / np.linalg.norm(normal)
+    pts = circle_points(c, np.array(normal), radius, n=16)
+    assert pts.shape == (16, 3)
+    assert np.allclose((pts - c) @ n, 0.0, atol=1e-6 * max(1.0, radius))
+    assert np.allclose(np.linalg.norm(pts - c, axis=1), radius, rtol=1e-9)
+    assert np.allclose(pts.mean(axis=0), c, atol=1e-6 * max(1.0, radius))
+
+
+@pytest.mark.parametrize("normal", [(0, 0, 1), (0, 0, -1), (1, 0, 0), (0, -1, 0), (-1, -1, 0)],
+                         ids=["up", "down", "east", "south", "southwest"])
+def test_givens_matrix_axis_directions(normal):
+    assert np.allclose(givens_matrix(np.array(normal, float)) @ (np.array(normal) / np.linalg.norm(normal)),
+                       [0, 0, 1])
+
+
+def test_givens_matrix_of_a_zero_normal_is_the_identity():
+    assert np.array_equal(givens_matrix(np.zeros(3)), np.eye(3))
+
+
+def test_travel_normals_follow_the_path_and_survive_a_hover():
+    p0 = np.zeros(3)
+    centres = np.array([[1.0, 0, 0], [2.0, 0, 0], [2.0, 0, 0], [2.0, 1.0, 0]])
+    n = travel_normals(p0, centres)
+    assert np.allclose(n, [[1, 0, 0], [1, 0, 0], [1, 0, 0], [0, 1, 0]])
+    hover = travel_normals(p0, np.zeros((3, 3)))
+    assert np.allclose(hover, [[0, 0, 1]] * 3)  # horizontal circles
+
+
+def test_regression_interval_radius_is_formula_16():
+    x = np.array([0.0, 1.0, 2.0, 3.0, 4.0])
+    s, n, xbar, sxx = 0.5, len(x), x.mean(), float(np.sum((x - x.mean()) ** 2))
+    r = regression_interval_radius(s, n, 6.0, xbar, sxx)
+    assert math.isclose(float(r), s * math.sqrt(1 + 1 / n + (6.0 - xbar) ** 2 / sxx))
+    # The leverage form of a line fit gives the same interval.
+    design = np.stack([np.ones_like(x), x], axis=1)
+    assert np.isclose(leverage_interval_radius(s, design, np.array([1.0, 6.0]))[0], r)
+    # Formula (17) combines the axes.
+    assert math.isclose(float(combine_axes(np.array([3.0, 4.0, 12.0]))), 13.0)
+
+
+def test_conformal_quantile_is_the_finite_sample_order_statistic():
+    scores = np.arange(1, 20, dtype=float)  # 19 scores: ceil(20 * 0.95) = 19th
+    assert conformal_quantile(scores, 0.95) == 19.0
+    assert conformal_quantile(scores[:10], 0.95) == math.inf
+    assert conformal_quantile(scores, 0.5) == 10.0
+
+
+def _track_at(t: float, pos, dt: float = 0.1, n: int = 30) -> Track:
+    tr = Track(100)
+    for i in range(n):
+        row = np.full(len(COLUMNS), np.nan)
+        row[0] = t - (n - 1 - i) * dt
+        row[1:4] = pos
+        row[-1] = 0.0
+        tr.append(row)
+    return tr
+
+
+def _table(value_by_state: dict[str, float], n_h: int = 3) -> CalibrationTable:
+    rng = np.random.default_rng(0)
+    scores, states, hidx, bidx = [], [], [], []
+    for s, v in value_by_state.items():
+        for h in range(n_h):
+            x = rng.uniform(0, 2 * v, 2000)
+            scores.append(x)
+            states.append(np.full(len(x), FLIGHT_STATES.index(s)))
+            hidx.append(np.full(len(x), h))
+            bidx.append(np.zeros(len(x), int))
+    q, c = fit_calibration_table(np.concatenate(scores), np.concatenate(states),
+                                 np.concatenate(hidx), np.concatenate(bidx), n_h)
+    return CalibrationTable(np.array([1.0, 3.0, 5.0])[:n_h], q, c)
+
+
+def test_calibration_table_is_per_state_and_pools_where_data_is_missing():
+    tab = _table({"level": 1.0, "circle": 5.0})
+    hs = np.array([1.0, 3.0, 5.0])
+    level = tab.lookup(0.95, 0, "level", hs)
+    circle = tab.lookup(0.95, 0, "circle", hs)
+    assert np.allclose(level, 1.9, atol=0.1) and np.allclose(circle, 9.5, atol=0.4)
+    # climb has no data: the pooled row of the bucket, between the two.
+    climb = tab.lookup(0.95, 0, "climb", hs)
+    assert np.all(climb > level) and np.all(climb <= circle + 1e-9)
+    # An empty rate bucket takes the pooled value of all buckets.
+    assert np.allclose(tab.lookup(0.95, 3, "level", hs), tab.lookup(0.95, 0, "level", hs), rtol=0.2)
+    assert np.all(tab.lookup(0.99, 0, "level", hs) >= level)
+
+
+def test_saved_calibration_round_trips_and_scales_sigma(tmp_path):
+    tab = _table({"level": 1.0, "turn": 3.0})
+    path = tmp_path / "pred_envelope.npz"
+    save_calibration(path, {"kf_cv": tab})
+    loaded = load_calibration(path)["kf_cv"]
+    assert np.array_equal(loaded.quantiles, tab.quantiles)
+    env = Envelope.load("kf_cv", 0.95, str(path), online=False)
+    assert env.calibrated
+    track = _track_at(100.0, [0, 0, 0])
+    path_ = PredictedPath(np.array([1.0, 3.0, 5.0]), np.zeros((3, 3)), np.array([1.0, 2.0, 4.0]))
+    r = env.radii(path_, "turn", track)
+    assert np.allclose(r, tab.lookup(0.95, 0, "turn", path_.horizons_s) * path_.sigma_m)
+    # A predictor the file does not know: uncalibrated fallback sqrt(-ln(1 - p)).
+    other = Envelope.load("bpnet", 0.95, str(path), online=False)
+    assert not other.calibrated
+    assert np.allclose(other.radii(path_, "turn", track), math.sqrt(-math.log(0.05)) * path_.sigma_m)
+
+
+def test_missing_shipped_table_falls_back_uncalibrated(monkeypatch, tmp_path):
+    monkeypatch.setattr(env_mod, "DEFAULT_ENVELOPE_PATH", tmp_path / "absent.npz")
+    env = Envelope.load("constant_velocity")
+    assert not env.calibrated and env.source == ""
+
+
+def _write_pair(tmp_path, header: dict, arrays: dict):
+    npz = tmp_path / "cal.npz"
+    np.savez(npz, **arrays)
+    (tmp_path / "cal.json").write_text(json.dumps(header))
+    return npz
+
+
+def _good_header_and_arrays():
+    tab = _table({"level": 1.0})
+    header = {"format": env_mod.ENVELOPE_FORMAT, "version": env_mod.ENVELOPE_VERSION,
+              "states": list(env_mod.TABLE_STATES), "probabilities": list(env_mod.TABLE_PROBABILITIES),
+              "dt_bucket_edges_s": list(env_mod.DT_BUCKET_EDGES_S),
+              "predictors": {"x": {"horizons": 3}}}
+    arrays = {"x__horizons_s": tab.horizons_s, "x__quantiles": tab.quantiles, "x__counts": tab.counts}
+    return header, arrays
+
+
+def _refusal(case: str, tmp_path):
+    header, arrays = _good_header_and_arrays()
+    if case == "version":
+        header["version"] = 99
+    elif case == "format":
+        header["format"] = "something else"
+    elif case == "shape":
+        arrays["x__quantiles"] = arrays["x__quantiles"][:, :, :2]
+    elif case == "missing_array":
+        del arrays["x__counts"]
+    npz = _write_pair(tmp_path, header, arrays)
+    if case == "truncated":
+        data = npz.read_bytes()
+        npz.write_bytes(data[: len(data) // 2])
+    elif case == "missing_json":
+        (tmp_path / "cal.json").unlink()
+    elif case == "missing_npz":
+        npz.unlink()
+    elif case == "bad_json":
+        (tmp_path / "cal.json").write_text("{not json")
+    return npz
+
+
+@pytest.mark.parametrize("case", ["version", "format", "shape", "missing_array", "truncated",
+                                  "missing_json", "missing_npz", "bad_json"])
+def test_bad_calibration_files_are_refused_in_one_line_naming_the_file(case, tmp_path):
+    npz = _refusal(case, tmp_path)
+    with pytest.raises(ModelFileError) as err:
+        Envelope.load("x", 0.95, str(npz))
+    msg = str(err.value)
+    assert "\n" not in msg and "cal." in msg
+
+
+def test_the_good_pair_loads(tmp_path):
+    header, arrays = _good_header_and_arrays()
+    npz = _write_pair(tmp_path, header, arrays)
+    assert Envelope.load("x", 0.95, str(npz)).calibrated
+
+
+def test_online_factor_reaches_the_probability_on_a_vehicle_the_table_does_not_fit():
+    """The vehicle's own realised errors (ACI) bring coverage near p even when sigma is 3x too small."""
+    rng = np.random.default_rng(3)
+    env = Envelope("none", 0.95)
+    track = Track(400)
+    hs = np.array([1.0, 3.0, 5.0])
+    hits = []
+    truth_at = {}
+    pending = []
+    for i in range(6000):
+        t = i * 0.1
+        row = np.full(len(COLUMNS), np.nan)
+        row[0], row[-1] = t, 0.0
+        row[1:4] = 0.0
+        track.append(row)
+        errs = rng.normal(0.0, 3.0, size=(3, 2)) * hs[:, None] ** 0.5  # true error, sigma 3x larger
+        centres = np.zeros((3, 3))
+        centres[:, :2] = errs  # truth is the origin
+        r = env.radii(PredictedPath(hs, centres, 1.0 * hs ** 0.5), "level", track)
+        if i > 1500:
+            hits.append(np.linalg.norm(centres, axis=1) <= r)
+    cover = np.mean(hits, axis=0)
+    assert np.all(cover > 0.92) and np.all(cover < 0.98), cover
+    assert np.all(env.factors(track) > 1.5)
+
+
+def test_a_track_reset_forgets_pending_predictions_but_keeps_the_factor():
+    env = Envelope("none", 0.9)
+    track = _track_at(100.0, [0, 0, 0])
+    hs = np.array([1.0])
+    for i in range(50):
+        row = np.full(len(COLUMNS), np.nan)
+        row[0], row[1:4], row[-1] = 100.0 + 0.1 * (i + 1), 0.0, 0.0
+        track.append(row)
+        env.radii(PredictedPath(hs, np.array([[10.0, 0, 0]]), np.array([1.0])), "level", track)
+    f = env.factors(track)[0]
+    assert f > 1.0  # every prediction missed
+    track.reset()
+    row[0] = 50.0  # a restart earlier in time (a new replay)
+    track.append(row)
+    env.radii(PredictedPath(hs, np.array([[0.0, 0, 0]]), np.array([1.0])), "level", track)
+    assert env.factors(track)[0] == pytest.approx(f)

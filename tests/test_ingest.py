@@ -1,0 +1,141 @@
+"""The MAVSDK adapter with the real MAVSDK: passive sockets, allow-list, id bounds, conflicts."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from monitor.config import ServiceConfig
+from monitor.ingest import Inbox, Link, MavlinkIngest
+
+pytestmark = pytest.mark.integration
+
+
+class _Buf:
+    def __init__(self):
+        self.data = b""
+
+    def write(self, b):
+        self.data += b
+
+    def take(self) -> bytes:
+        d, self.data = self.data, b""
+        return d
+
+
+def vehicle(sysid: int, comp: int = 1):
+    buf = _Buf()
+    return buf, mavlink2.MAVLink(buf, srcSystem=sysid, srcComponent=comp)
+
+
+def burst(sysid: int, k: int, comp: int = 1) -> bytes:
+    buf, mav = vehicle(sysid, comp)
+    mav.heartbeat_send(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4, 0, 0, 4)
+    mav.global_position_int_send(k * 100, 473977420 + k, 85455940, 500000, 12000, 100, 0, 0, 9000)
+    return buf.take()
+
+
+async def _run(cfg: ServiceConfig, feed):
+    loop = asyncio.get_running_loop()
+    inboxes: dict[int, Inbox] = {}
+
+    def on_system(sid):
+        inboxes[sid] = Inbox(loop, 64)
+        return inboxes[sid]
+
+    ingest = MavlinkIngest(cfg, on_system)
+    await ingest.start()
+    try:
+        await feed(ingest)
+        await asyncio.sleep(0.3)
+        return ingest.report(), inboxes
+    finally:
+        await ingest.stop()
+
+
+def test_link_urls():
+    assert Link.parse("udpin://0.0.0.0:14550") == Link("udp", "0.0.0.0", 14550)
+    assert Link.parse("tcp://127.0.0.1:5760").scheme == "tcp"
+    assert Link.parse("serial:///dev/ttyUSB0:57600") == Link("serial", "", 0, "/dev/ttyUSB0", 57600)
+
+
+def test_passive_udp_receives_and_never_sends(udp_port):
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sender.bind(("127.0.0.1", 0))
+    sender.setblocking(False)
+
+    async def feed(ingest):
+        for k in range(30):
+            for sid in (1, 2):
+                sender.sendto(burst(sid, k), ("127.0.0.1", udp_port))
+            await asyncio.sleep(0.02)
+
+    report, inboxes = asyncio.run(_run(ServiceConfig(mavlink=(f"udpin://127.0.0.1:{udp_port}",)), feed))
+    with pytest.raises(BlockingIOError):
+        sender.recv(4096)
+    assert sorted(inboxes) == [1, 2]
+    assert report["outgoing_dropped_bytes"] > 0  # MAVSDK tried; nothing left the process
+    items = list(inboxes[1]._items)
+    names = {name for _, comp, name, _ in items}
+    assert {"HEARTBEAT", "GLOBAL_POSITION_INT"} <= names
+    fields = json.loads(next(f for _, _, n, f in items if n == "GLOBAL_POSITION_INT"))
+    assert fields["lat"] > 473977000
+
+
+def test_allow_list_and_unknown_id_burst():
+    async def feed(ingest):
+        for k in range(5):
+            ingest.feed(burst(7, k), "udp:a")
+            for sid in range(20, 220):
+                ingest.feed(burst(sid, k), "udp:b")
+            await asyncio.sleep(0.02)
+
+    report, inboxes = asyncio.run(_run(ServiceConfig(mavlink=(), allow_system_ids=(7,)), feed))
+    assert sorted(inboxes) == [7]
+    assert report["tracked_system_ids"] == 1
+    assert report["unknown_id_frames"] == 200 * 5 * 2
+    assert len(report["unknown_system_ids"]) <= 64  # reported, not tracked without limit
+
+
+def test_max_vehicles_bounds_tracking():
+    async def feed(ingest):
+        for sid in range(1, 50):
+            ingest.feed(burst(sid, 0), "udp:x")
+        await asyncio.sleep(0.05)
+
+    report, inboxes = asyncio.run(_run(ServiceConfig(mavlink=(), max_vehicles=10), feed))
+    assert report["tracked_system_ids"] == 10 and len(inboxes) <= 10
+
+
+def test_two_sources_claiming_one_system_id_are_reported():
+    async def feed(ingest):
+        for k in range(5):
+            ingest.feed(burst(4, k), "udp:127.0.0.1:1000")
+            ingest.feed(burst(4, k), "udp:127.0.0.1:2000")
+            await asyncio.sleep(0.01)
+
+    report, _ = asyncio.run(_run(ServiceConfig(mavlink=()), feed))
+    assert report["conflicting_system_ids"] == {4: ["udp:127.0.0.1:1000", "udp:127.0.0.1:2000"]}
+    assert report["conflict_frames"] == 10
+
+
+def test_garbage_truncated_and_bad_crc_never_stop_ingest():
+    good = burst(3, 1)
+    buf, mav = vehicle(5)
+    mav.heartbeat_send(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4, 0, 0, 4)
+    bad_crc = bytearray(buf.take())
+    bad_crc[-1] ^= 0xFF
+
+    async def feed(ingest):
+        ingest.feed(b"\x00" * 100 + b"\xfd\x09", "udp:x")   # garbage + truncated frame
+        ingest.feed(bytes(bad_crc), "udp:x")                  # a new id with a bad CRC
+        ingest.feed(good, "udp:x")
+        await asyncio.sleep(0.05)
+
+    report, inboxes = asyncio.run(_run(ServiceConfig(mavlink=()), feed))
+    assert report["garbage_bytes"] >= 100 and report["truncated_frames"] == 1
+    assert 5 not in inboxes and 3 in inboxes
