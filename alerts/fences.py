@@ -533,47 +533,43 @@ class _Columns:
     def __init__(self, scene: "Scene", cols: np.ndarray):
         self.cols = np.asarray(cols, dtype=np.intp)
         polys = self.cols[self.cols < scene.n_poly]
-        circles = self.cols[(self.cols >= scene.n_poly) & (self.cols < scene.n_fences)]
-        alts = self.cols[self.cols >= scene.n_fences]
+        circles = self.cols[(self.cols >= scene.n_poly) & (self.cols < scene.n_fences)] - scene.n_poly
         self.n_poly, self.n_circle = len(polys), len(circles)
-        self.n_fences = self.n_poly + self.n_circle
+        self.n_shaped = self.n_poly + self.n_circle
         self.edges = _Edges(np.arange(len(polys)), [scene._poly_segs[i] for i in polys]) if len(polys) else None
-        ci = circles - scene.n_poly
-        self.circle_e, self.circle_n = scene._circle_e[ci], scene._circle_n[ci]
-        self.circle_r = scene._circle_r[ci]
-        fences = self.cols[:self.n_fences]
-        self.floor_u, self.ceil_u = scene.floor_u[fences], scene.ceil_u[fences]
-        self.sign = scene.sign[fences]
-        self.banded = np.flatnonzero(np.isfinite(self.floor_u) | np.isfinite(self.ceil_u))
-        self.all_banded = len(self.banded) == self.n_fences
-        ai = alts - scene.n_fences
-        self.alt_sign, self.alt_limit_u = scene._alt_sign[ai], scene._alt_limit_u[ai]
+        self.circle_e, self.circle_n = scene._circle_e[circles], scene._circle_n[circles]
+        self.circle_r = scene._circle_r[circles]
+        self.floor_u, self.ceil_u = scene.floor_u[self.cols], scene.ceil_u[self.cols]
+        self.sign = scene.sign[self.cols]
+        banded = np.flatnonzero(np.isfinite(self.floor_u) | np.isfinite(self.ceil_u))
+        self.banded = slice(None) if len(banded) == len(self.cols) else (banded if len(banded) else None)
 
-    def horizontal(self, e: np.ndarray, n: np.ndarray, out: np.ndarray) -> None:
+    def horizontal(self, e: np.ndarray, n: np.ndarray) -> np.ndarray:
+        """(K, len(cols)) signed horizontal distances (−∞ for the altitude limits)."""
+        out = np.full((e.shape[0], len(self.cols)), -np.inf)
         if self.edges is not None:
             out[:, :self.n_poly] = self.edges.signed_distance(e, n)
         if self.n_circle:
             d = np.hypot(e[:, None] - self.circle_e, n[:, None] - self.circle_n)
             d -= self.circle_r
-            out[:, self.n_poly:self.n_fences] = d
-
-    def clearance(self, p: np.ndarray) -> np.ndarray:
-        """(K, len(cols)) exact clearance of the points ``p`` (K, 3)."""
-        out = np.empty((p.shape[0], len(self.cols)))
-        e, n, u = p[:, 0], p[:, 1], p[:, 2:3]
-        self.horizontal(e, n, out)
-        if len(self.banded):
-            b = slice(None) if self.all_banded else self.banded
-            qh = out[:, :self.n_fences][:, b]
-            qv = np.maximum(self.floor_u[b] - u, u - self.ceil_u[b])
-            sd = np.hypot(np.maximum(qh, 0.0), np.maximum(qv, 0.0))
-            sd += np.minimum(np.maximum(qh, qv), 0.0)
-            out[:, :self.n_fences][:, b] = sd
-        if self.n_fences:
-            out[:, :self.n_fences] *= self.sign
-        if len(self.alt_sign):
-            out[:, self.n_fences:] = self.alt_sign * (u - self.alt_limit_u)
+            out[:, self.n_poly:self.n_shaped] = d
         return out
+
+    def clearance(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(K, len(cols)) exact clearance of the points ``p`` (K, 3), and the horizontal
+        signed distances of the first point (len(cols),)."""
+        qh = self.horizontal(p[:, 0], p[:, 1])
+        qh0 = qh[0].copy()
+        b = self.banded
+        if b is not None:
+            u = p[:, 2:3]
+            q = qh[:, b]
+            qv = np.maximum(self.floor_u[b] - u, u - self.ceil_u[b])
+            sd = np.hypot(np.maximum(q, 0.0), np.maximum(qv, 0.0))
+            sd += np.minimum(np.maximum(q, qv), 0.0)
+            qh[:, b] = sd
+        qh *= self.sign
+        return qh, qh0
 
 
 class Scene:
@@ -581,7 +577,9 @@ class Scene:
 
     Built once per vehicle and frame (``project``); ``clearance`` is vectorised over points
     and fences. Column ``j`` of every result is ``names[j]``, laid out by
-    ``scene_columns``: polygon fences, circle fences, then the altitude limits.
+    ``scene_columns``: polygon fences, circle fences, then the altitude limits. A global
+    altitude limit is an inclusion column whose horizontal region is the whole plane
+    (``qh = −∞``) with the limit as its floor (minimum) or ceiling (maximum).
     """
 
     def __init__(self, frame: LocalFrame, fences: list[Fence], min_alt_m: float = NAN,
@@ -593,7 +591,7 @@ class Scene:
         #: Index of each column's fence in the list given (-1 for an altitude limit).
         self.order: list[int] = [i for i, _, _ in layout]
         floor_u, ceil_u, sign = [], [], []
-        poly_segs, circles, alt_sign, alt_limit = [], [], [], []
+        poly_segs, circles = [], []
         for i, _, kind in layout:
             if i < 0:
                 continue
@@ -611,28 +609,33 @@ class Scene:
                     a = _ring_enu(ring, frame)
                     segs.append(np.hstack([a, np.roll(a, -1, axis=0)]))
             poly_segs.append(np.vstack(segs))
-        for limit, s in ((min_alt_m, 1.0), (max_alt_m, -1.0)):
-            if math.isfinite(limit):
-                alt_sign.append(s)
-                alt_limit.append(limit - frame.alt0_m)
-        self.n_poly, self.n_circle, self.n_alt = len(poly_segs), len(circles), len(alt_sign)
+        if math.isfinite(min_alt_m):
+            floor_u.append(min_alt_m - frame.alt0_m)
+            ceil_u.append(math.inf)
+            sign.append(-1.0)
+        if math.isfinite(max_alt_m):
+            floor_u.append(-math.inf)
+            ceil_u.append(max_alt_m - frame.alt0_m)
+            sign.append(-1.0)
+        self.n_poly, self.n_circle = len(poly_segs), len(circles)
         self.n_fences = self.n_poly + self.n_circle
         self.floor_u = np.array(floor_u, dtype=float)
         self.ceil_u = np.array(ceil_u, dtype=float)
-        #: +1 exclusion (clearance = sd), -1 inclusion (clearance = -sd), per fence column.
+        #: +1 exclusion (clearance = sd), -1 inclusion and altitude limits (clearance = -sd).
         self.sign = np.array(sign, dtype=float)
         self._poly_segs = poly_segs
         c = np.array(circles, dtype=float).reshape(-1, 3)
         self._circle_e, self._circle_n, self._circle_r = c[:, 0].copy(), c[:, 1].copy(), c[:, 2].copy()
-        self._alt_sign = np.array(alt_sign, dtype=float)
-        self._alt_limit_u = np.array(alt_limit, dtype=float)
         self._all = _Columns(self, np.arange(self.size))
         self._narrow: dict[bytes, _Columns] = {}
-        # Broad phase: per column, an exact clearance and where it was computed. The
-        # clearance is 1-Lipschitz, so any anchor bounds it everywhere: the anchors make
-        # ``clearance(..., reach_m)`` cheaper, never different in its verdicts.
-        self._anchor_pos = np.zeros((self.size, 3))
-        self._anchor_val = np.full(self.size, -np.inf)
+        # Broad phase: per column, the exact horizontal signed distance at an anchor point.
+        # It is 1-Lipschitz, so it bounds the horizontal distance anywhere; the vertical
+        # one is exact and cheap. Anchors make ``bounded_clearance`` cheaper, never
+        # different in its verdicts.
+        self._anchor_e = np.zeros(self.size)
+        self._anchor_n = np.zeros(self.size)
+        self._anchor_qh = np.full(self.size, np.nan)  # NaN: no anchor yet
+        self._anchor_qh[self.n_fences:] = -np.inf  # altitude limits: the whole plane
 
     @property
     def size(self) -> int:
@@ -640,57 +643,53 @@ class Scene:
 
     def horizontal_signed_distance(self, e: np.ndarray, n: np.ndarray) -> np.ndarray:
         """(K, F) signed horizontal distance to each fence's region (positive outside);
-        altitude columns are −∞ (no horizontal extent)."""
+        altitude columns are −∞ (their region is the whole plane)."""
         e = np.asarray(e, dtype=float).reshape(-1)
         n = np.asarray(n, dtype=float).reshape(-1)
-        out = np.full((e.shape[0], self.size), -np.inf)
-        self._all.horizontal(e, n, out)
-        return out
+        return self._all.horizontal(e, n)
 
-    def clearance(self, points_enu: np.ndarray, reach_m: float | None = None,
-                  force: np.ndarray | None = None) -> np.ndarray:
+    def clearance(self, points_enu: np.ndarray) -> np.ndarray:
         """(K, F) distance of each point to each fence's violating region (≤ 0: violating).
 
         The extrusion of the horizontal signed distance ``qh`` by the altitude band's
         ``qv``: ``sd = |(max(qh,0), max(qv,0))| + min(max(qh,qv), 0)``, exact, so a sphere
         of radius r at a point reaches the violating region iff its clearance is ≤ r.
-
-        With ``reach_m`` (the caller's largest ``|p_k - p_0| + r_k``, margins included), a
-        broad phase first bounds each column's clearance at the first point from its last
-        exact value (the clearance is 1-Lipschitz); a column bounded above ``reach_m``
-        cannot come within any radius of the points and holds that bound minus each
-        point's distance from the first (a lower bound, > every radius); the others, and
-        those where ``force`` (bool, (F,)) is true, are computed exactly.
         """
         p = np.asarray(points_enu, dtype=float).reshape(-1, 3)
-        if reach_m is None:
-            return self._all.clearance(p)
-        out, _ = self.bounded_clearance(p, reach_m, force)
-        return out
+        return self._all.clearance(p)[0]
 
-    def bounded_clearance(self, p: np.ndarray, reach_m: float, force: np.ndarray | None = None,
-                          step_m: np.ndarray | None = None) -> tuple[np.ndarray, bool]:
-        """``clearance(p, reach_m, force)`` and whether any column was computed exactly.
+    def bounded_clearance(self, points_enu: np.ndarray, thresholds_m: np.ndarray,
+                          force: np.ndarray | None = None) -> tuple[np.ndarray, bool]:
+        """(K, F) clearances, exact wherever they can be ``<= thresholds_m`` (K,), and
+        whether any column needed the exact computation.
 
-        ``step_m`` (K,) is ``|p_k - p_0|`` when the caller has it.
+        Broad phase: from each column's anchor, ``|qh(p) - qh(anchor)| <= |p - anchor|``
+        horizontally, and ``sd`` is non-decreasing in ``qh`` and ``qv``, so
+        ``sign · sd(qh(anchor) − sign·δ, qv)`` bounds the clearance from below. A column
+        whose bound exceeds the threshold at every point keeps that bound (it cannot
+        change a verdict); the others, and those where ``force`` (bool, (F,)) is true,
+        are computed exactly (narrow phase) and become anchored at the first point.
         """
-        d = p[0] - self._anchor_pos
-        lb = self._anchor_val - np.sqrt((d * d).sum(axis=1))
-        near = lb <= reach_m
+        p = np.asarray(points_enu, dtype=float).reshape(-1, 3)
+        u = p[:, 2:3]
+        delta = np.hypot(p[:, 0:1] - self._anchor_e, p[:, 1:2] - self._anchor_n)
+        q = self._anchor_qh - self.sign * delta
+        qv = np.maximum(self.floor_u - u, u - self.ceil_u)
+        lb = np.hypot(np.maximum(q, 0.0), np.maximum(qv, 0.0))
+        lb += np.minimum(np.maximum(q, qv), 0.0)
+        lb *= self.sign
+        near = ~(lb > np.asarray(thresholds_m, dtype=float)[:, None]).all(axis=0)  # NaN anchor: near
         if force is not None:
             near |= force
-        if step_m is None:
-            w = p - p[0]
-            step_m = np.sqrt((w * w).sum(axis=1))
-        out = lb - step_m[:, None]
         if not near.any():
-            return out, False
+            return lb, False
         cols = self._all if near.all() else self._columns(near)
-        exact = cols.clearance(p)
-        out[:, cols.cols] = exact
-        self._anchor_pos[cols.cols] = p[0]
-        self._anchor_val[cols.cols] = exact[0]
-        return out, True
+        exact, qh0 = cols.clearance(p)
+        lb[:, cols.cols] = exact
+        self._anchor_e[cols.cols] = p[0, 0]
+        self._anchor_n[cols.cols] = p[0, 1]
+        self._anchor_qh[cols.cols] = qh0
+        return lb, True
 
     def _columns(self, near: np.ndarray) -> _Columns:
         key = near.tobytes()
@@ -706,7 +705,7 @@ class Scene:
 
         Boundary (3) for an exclusion fence entered and for an inclusion fence left
         sideways; minimum (1) / maximum (2) altitude for an inclusion fence left through
-        its floor / ceiling and for the global altitude limits.
+        its floor / ceiling, and for the global altitude limits.
         """
         p = np.asarray(point_enu, dtype=float).reshape(1, 3)
         c = self.clearance(p)[0] if clearance is None else clearance
@@ -714,15 +713,11 @@ class Scene:
         out = np.where(violating, BREACH_BOUNDARY, BREACH_NONE)
         if not violating.any():
             return out
-        f = self.n_fences
-        qh = self.horizontal_signed_distance(p[:, 0], p[:, 1])[0, :f]
+        qh = self.horizontal_signed_distance(p[:, 0], p[:, 1])[0]
         u = p[0, 2]
-        incl = violating[:f] & (self.sign < 0) & (qh < -EDGE_TOLERANCE_M)
-        out[:f] = np.where(incl & (u < self.floor_u + EDGE_TOLERANCE_M), BREACH_MINALT, out[:f])
-        out[:f] = np.where(incl & (u > self.ceil_u - EDGE_TOLERANCE_M), BREACH_MAXALT, out[:f])
-        for j, s in enumerate(self._alt_sign):
-            if violating[f + j]:
-                out[f + j] = BREACH_MINALT if s > 0 else BREACH_MAXALT
+        incl = violating & (self.sign < 0) & (qh < -EDGE_TOLERANCE_M)
+        out = np.where(incl & (u < self.floor_u + EDGE_TOLERANCE_M), BREACH_MINALT, out)
+        out = np.where(incl & (u > self.ceil_u - EDGE_TOLERANCE_M), BREACH_MAXALT, out)
         return out
 
 

@@ -69,6 +69,8 @@ from .fences import BREACH_NONE, EDGE_TOLERANCE_M, Fence, Scene, project, scene_
 NONE, ADVISORY, WARNING, BREACH = 0, 1, 2, 3
 LEVEL_NAMES = ("none", "advisory", "warning", "breach")
 NAN = float("nan")
+#: Broad-phase slack: a fence is computed exactly once within this of any threshold.
+_BROAD_SLACK_M = 1.0
 #: UNIX-time seconds carry ~0.2 µs of rounding: 10 updates of 0.1 s make 1 s.
 _TIME_SLACK_S = 1e-3
 
@@ -106,18 +108,18 @@ def assess(scene: Scene, position_enu: np.ndarray, horizons_s: np.ndarray | None
         pts = np.empty((len(h) + 1, 3))
         pts[0] = p0
         pts[1:] = c
-        d = pts - p0
-        step = np.sqrt((d * d).sum(axis=1))
-        reach = float(np.fmax.reduce(step[1:] + r))  # fmax ignores NaN centres and radii
-        if not math.isfinite(reach):
-            reach = float(np.fmax.reduce(step))
-        reach = max(reach, 0.0) if math.isfinite(reach) else 0.0
-        cl, any_near = scene.bounded_clearance(pts, reach + margin_m + 1.0, force, step)
-        if not any_near and union is None:
+        thresholds = np.empty(len(h) + 1)
+        thresholds[0] = 0.0
+        thresholds[1:] = np.fmax(r, 0.0)  # fmax: a NaN radius counts as 0
+        thresholds += max(margin_m, 0.0) + _BROAD_SLACK_M
+        cl, any_near = scene.bounded_clearance(pts, thresholds, force)
+        if not any_near:
             zeros = np.zeros(scene.size, dtype=np.int8)  # every fence beyond reach: nothing to say
-            return Assessment(zeros, zeros, np.full(scene.size, NAN), cl[0], zeros)
+            ttb = np.full(scene.size, NAN)
+            return _fold(Assessment(zeros, zeros, ttb, cl[0], zeros), cl, union)
     else:
-        cl = scene.clearance(p0.reshape(1, 3), reach_m=max(margin_m, 0.0) + 1.0, force=force)
+        cl, _ = scene.bounded_clearance(p0.reshape(1, 3), np.array([max(margin_m, 0.0) + _BROAD_SLACK_M]),
+                                        force)
     if union is not None:
         cols, target = union
         cl[:, target] = cl[:, cols].max(axis=1)
@@ -141,6 +143,12 @@ def assess(scene: Scene, position_enu: np.ndarray, horizons_s: np.ndarray | None
         held = np.where(c0 <= max(margin_m, tol), BREACH, NONE).astype(np.int8)
     btype = scene.breach_types(p0, c0) if observed.max(initial=0) == BREACH else np.zeros(c0.shape, np.int8)
     return Assessment(observed, held, ttb, c0, btype)
+
+
+def _fold(a: Assessment, cl: np.ndarray, union: tuple[np.ndarray, int] | None) -> Assessment:
+    if union is not None:
+        a.clearance_m[union[1]] = cl[0, union[0]].max()
+    return a
 
 
 def _first_crossing(h: np.ndarray, c0: float, values: np.ndarray) -> float:
@@ -188,12 +196,6 @@ class GeofenceMonitor:
         self.last_breach_type = BREACH_NONE
         self._frame: LocalFrame | None = None
         self._scene: Scene | None = None
-        self._names: list[str] = []
-        self._kinds: list[str] = []
-        self._cols: np.ndarray = np.zeros(0, dtype=np.intp)
-        self._union: tuple[np.ndarray, int] | None = None
-        self._pairs: list[_Pair] = []
-        self._active = np.zeros(0, dtype=bool)
         self._m = int(self.alert_cfg.raise_m)
         self._n = int(self.alert_cfg.raise_n)
         self._hist_i = 0

@@ -7,7 +7,9 @@ pressure and IMU; ``None`` for messages that only update that latest state.
 
 Every field is checked here: NaN or infinite values, coordinates out of range, no fix
 (``lat = lon = 0`` in GLOBAL_POSITION_INT, ``fix_type < 3`` in GPS_RAW_INT) raise
-``TelemetryRejected`` with a short reason that the caller counts.
+``TelemetryRejected`` with a short reason that the caller counts. Velocity is the
+exception: absent or garbage components become NaN (counted in ``counts``) and the
+position is kept.
 
 Position comes from GLOBAL_POSITION_INT; GPS_RAW_INT stands in only while a vehicle
 sends no GLOBAL_POSITION_INT (``RAW_GPS_FALLBACK_S``), as some telemetry radios strip it.
@@ -124,10 +126,32 @@ class TelemetryFuser:
         alt = _checked("alt", _num(fields, "alt", 1e-3), *ALT_RANGE_M)
         return lat, lon, alt
 
+    def _count(self, reason: str) -> None:
+        self.counts[reason] = self.counts.get(reason, 0) + 1
+
+    def _velocity(self, fields: dict, keys: tuple[str, ...], scale: float) -> list[float]:
+        """Velocity components, NaN where absent or garbage: a bad velocity never costs
+        a good position (the preprocessor then estimates velocity from positions)."""
+        out, bad = [], None
+        for key in keys:
+            if fields.get(key) is None:
+                out.append(NAN)
+                bad = bad or "velocity_absent"
+                continue
+            try:
+                v = float(fields[key]) * scale
+            except (TypeError, ValueError):
+                v = NAN
+            if not (math.isfinite(v) and abs(v) <= MAX_SPEED_M_S):
+                v, bad = NAN, "velocity_garbage"
+            out.append(v)
+        if bad:
+            self._count(bad)
+        return out
+
     def _global_position(self, fields: dict, t_s: float) -> TelemetrySample:
         lat, lon, alt = self._position(fields)
-        vn, ve, vd = (_checked(k, _num(fields, k, 0.01), -MAX_SPEED_M_S, MAX_SPEED_M_S)
-                      for k in ("vx", "vy", "vz"))
+        vn, ve, vd = self._velocity(fields, ("vx", "vy", "vz"), 0.01)
         boot = _num(fields, "time_boot_ms", 1e-3) if "time_boot_ms" in fields else NAN
         return self._sample(t_s, lat, lon, alt, vn, ve, vd, boot)
 
@@ -136,12 +160,14 @@ class TelemetryFuser:
             raise TelemetryRejected("no_fix", f"fix_type={fields['fix_type']}")
         lat, lon, alt = self._position(fields)
         vn = ve = NAN
-        vel = fields.get("vel", 65535)
-        cog = fields.get("cog", 65535)
-        if vel != 65535 and cog != 65535:
-            speed = _checked("vel", _num(fields, "vel", 0.01), 0.0, MAX_SPEED_M_S)
-            course = math.radians(_num(fields, "cog", 0.01))
-            vn, ve = speed * math.cos(course), speed * math.sin(course)
+        if fields.get("vel", 65535) != 65535 and fields.get("cog", 65535) != 65535:
+            (speed,) = self._velocity(fields, ("vel",), 0.01)
+            try:
+                course = math.radians(float(fields["cog"]) * 0.01)
+            except (TypeError, ValueError):
+                course = NAN
+            if speed >= 0 and math.isfinite(course):
+                vn, ve = speed * math.cos(course), speed * math.sin(course)
         boot = _num(fields, "time_usec", 1e-6) if "time_usec" in fields else NAN
         return self._sample(t_s, lat, lon, alt, vn, ve, NAN, boot)
 

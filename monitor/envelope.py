@@ -459,7 +459,7 @@ class Envelope:
         if st is None or not st.matches(h):
             st = _OnlineState(h, self.aci_gamma)
             self._states[track] = st
-        elif t_now <= st.last_t - 1e-9 or (len(track) and track.t[0] > st.last_t + 1e-9 and st.last_t > -math.inf):
+        elif t_now < st.last_t - 1e-5 or (track.t[0] > st.last_t + 1e-5 and st.last_t > -math.inf):
             # The track was reset (a long gap) or rewound: the pending predictions refer to
             # another stretch of flight. Keep the learnt factors, forget the pending ones.
             st.pending = _Pending(size=st.pending.size, n_h=len(h))
@@ -469,7 +469,7 @@ class Envelope:
     def _check_matured(self, st: _OnlineState, track: Track) -> None:
         pend = st.pending
         t = track.t
-        matured = pend.target_t <= t[-1] + 1e-9
+        matured = pend.target_t <= t[-1] + 1e-5
         if not matured.any():
             return
         rows, cols = np.nonzero(matured)

@@ -69,13 +69,16 @@ class TruthInFrame:
     seg_t_s: np.ndarray
     vel: np.ndarray  # (N, 3)
     vehicle_type: str = ""
+    seg_index: np.ndarray | None = None
+    seg_turned_deg: np.ndarray | None = None
 
     @classmethod
     def from_track(cls, truth, frame) -> "TruthInFrame":
         e, n, u = frame.to_enu(truth.lat_deg, truth.lon_deg, truth.alt_m)
         vel = np.stack([truth.ve_m_s, truth.vn_m_s, truth.vu_m_s], axis=1)
         return cls(np.asarray(truth.t_unix_s, float), np.stack([e, n, u], axis=1), np.asarray(truth.state),
-                   np.asarray(truth.seg_t_s, float), vel, truth.vehicle_type)
+                   np.asarray(truth.seg_t_s, float), vel, truth.vehicle_type,
+                   np.asarray(truth.seg_index), np.asarray(truth.seg_turned_deg, float))
 
     def positions(self, times: np.ndarray) -> np.ndarray:
         """(len, 3) true positions at ``times``; NaN outside the truth's span."""

@@ -65,7 +65,10 @@ CURVATURE_CAP_1_M = 0.2
 TURN_START_DEG = 6.0
 TURN_START_S = 2.0
 TURN_END_DEG = 5.0
-TURN_END_S = 5.0
+TURN_END_S = 4.0
+TURN_END_HOLD_S = 1.5
+#: A track restart after a gap shorter than this keeps the turning episode going.
+TURN_BRIDGE_S = 6.0
 TURNED_CAP_DEG = 400.0
 G_M_S2 = 9.80665
 
@@ -189,11 +192,11 @@ def window_stats(signals: np.ndarray) -> np.ndarray:
 class TurnEpisode:
     """Net course change of the current turning episode (the ``turned_deg`` extension).
 
-    Fed one row at a time with the (3)-velocity. An episode starts when the course has
-    changed by more than ``TURN_START_DEG`` over the last ``TURN_START_S`` (counted from
-    there), and ends when it has changed by less than ``TURN_END_DEG`` over the last
-    ``TURN_END_S`` (straight again) or by more than ``TURN_END_DEG`` the other way (a
-    reversal). Deliberately the *net* change over windows, not a rate threshold: a slow
+    Fed one row at a time with the velocity over 2 s (first differences (3)). An episode
+    starts when the course has changed by more than ``TURN_START_DEG`` over the last
+    ``TURN_START_S`` (counted from there), and ends when it has changed by less than
+    ``TURN_END_DEG`` over the last ``TURN_END_S`` for ``TURN_END_HOLD_S`` (straight again)
+    or by more than twice that the other way (a reversal). Deliberately the *net* change over windows, not a rate threshold: a slow
     orbit in wind, whose ground course rate swings, stays one episode, and noise on a
     straight leg does not accumulate. Below ``MIN_SPEED_M_S`` the course is undefined and
     is held.
@@ -203,10 +206,10 @@ class TurnEpisode:
         self.reset()
 
     def reset(self) -> None:
-        self._offset = 0.0                    # unwrapping of the course
         self._last_raw = math.nan
         self._course = math.nan
-        self._t = 0.0
+        self._straight_since = math.nan
+        self._change_short = 0.0
         self._short: deque[tuple[float, float]] = deque()   # (t, course) of the last TURN_START_S
         self._long: deque[tuple[float, float]] = deque()    # ... of the last TURN_END_S
         self.start_deg = math.nan
@@ -214,13 +217,15 @@ class TurnEpisode:
 
     @property
     def turned_deg(self) -> float:
+        """Net change since the episode began, plus the change the 2 s velocity has not
+        seen yet (it describes the course of 1 s ago: half the last 2 s change)."""
         if self.sign == 0:
             return 0.0
-        return min(abs(self._course - self.start_deg), TURNED_CAP_DEG)
+        lead = max(0.0, self.sign * self._change_short) * 0.5
+        return min(abs(self._course - self.start_deg) + lead, TURNED_CAP_DEG)
 
-    def update(self, ve: float, vn: float, step_s: float) -> float:
-        self._t += step_s
-        t = self._t
+    def update(self, t: float, ve: float, vn: float) -> float:
+        """Fold in the velocity at time ``t`` (s); returns ``turned_deg``."""
         if math.hypot(ve, vn) >= MIN_SPEED_M_S:
             raw = math.degrees(math.atan2(ve, vn))
             if math.isnan(self._last_raw):
@@ -234,14 +239,22 @@ class TurnEpisode:
             q.append((t, self._course))
             while q[0][0] < t - horizon - 1e-9:
                 q.popleft()
-        change_short = self._course - self._short[0][1]
+        change_short = self._change_short = self._course - self._short[0][1]
         change_long = self._course - self._long[0][1]
         if self.sign == 0:
             if abs(change_short) > TURN_START_DEG:
                 self.sign = 1 if change_short > 0 else -1
                 self.start_deg = self._short[0][1]
-        elif abs(change_long) < TURN_END_DEG or change_long * self.sign < -TURN_END_DEG:
-            self.sign, self.start_deg = 0, math.nan
+                self._straight_since = math.nan
+        elif change_long * self.sign < -2.0 * TURN_END_DEG:
+            self.sign, self.start_deg = 0, math.nan          # reversed
+        elif abs(change_long) < TURN_END_DEG:
+            if math.isnan(self._straight_since):
+                self._straight_since = t
+            elif t - self._straight_since >= TURN_END_HOLD_S:
+                self.sign, self.start_deg = 0, math.nan      # straight again
+        else:
+            self._straight_since = math.nan
         return self.turned_deg
 
 
@@ -294,7 +307,11 @@ class FeatureExtractor:
         else:
             start = int(np.searchsorted(t, self._last_t, side="right"))
             if start == 0 or t[start - 1] != self._last_t:
+                # The track restarted: a new window, but a short gap keeps the turn going.
+                keep_turn = self._turn if 0 < t[0] - self._last_t < TURN_BRIDGE_S else None
                 self.reset()
+                if keep_turn is not None:
+                    self._turn = keep_turn
                 start = 0
         if n < 2:
             self._last_t = float(t[-1])
@@ -311,8 +328,9 @@ class FeatureExtractor:
             self._times.append(float(t[k]))
             self._rows.append(sig)
             self._pos.append((float(cur[1]), float(cur[2]), float(cur[3])))
-            T = lag * step
-            self._turn.update((cur[1] - mid[1]) / T, (cur[2] - mid[2]) / T, step)
+            old = data[k - 2 * lag]
+            T2 = 2 * lag * step
+            self._turn.update(float(t[k]), (cur[1] - old[1]) / T2, (cur[2] - old[2]) / T2)
         self._last_t = float(t[-1])
         horizon = self._last_t - self.window_s + 1e-6
         while self._times and self._times[0] < horizon:

@@ -100,9 +100,11 @@ def truth_at(tel: dict[str, np.ndarray], frame: LocalFrame, when: np.ndarray) ->
 
 
 def prediction_errors(store: HistoryStore, flight_id: int) -> dict[float, dict[str, float]]:
-    """Per stored horizon: ``n``, ``median_m``, ``p95_m`` of the 3-D distance between the
-    predicted point and where the flight's own record puts the vehicle at ``t + horizon``,
-    and ``coverage`` (share within ``radius_m``). Empty when nothing is computable."""
+    """Per stored horizon: ``n``, ``mean_m`` (the paper's error distance μ, formula (26)),
+    ``median_m`` and ``p95_m`` of the 3-D distance d (formula (25)) between the predicted
+    point and where the flight's own record puts the vehicle at ``t + horizon``, and
+    ``coverage``: the share within the envelope radius ``radius_m`` (§IV-B.2, formulas
+    (16)–(17) before calibration). Empty when nothing is computable."""
     tel = store.arrays("telemetry", flight_id, ["t", "lat", "lon", "alt_m"])
     pred = store.arrays("predictions", flight_id,
                         ["t", "horizon_s", "lat", "lon", "alt_m", "radius_m"])
@@ -126,6 +128,7 @@ def prediction_errors(store: HistoryStore, flight_id: int) -> dict[float, dict[s
         has_r = np.isfinite(radius)
         out[float(h)] = {
             "n": int(sel.sum()),
+            "mean_m": float(np.mean(e)),
             "median_m": float(np.median(e)),
             "p95_m": float(np.percentile(e, 95)),
             "coverage": float(np.mean(e[has_r] <= radius[has_r])) if has_r.any() else math.nan,
@@ -134,10 +137,15 @@ def prediction_errors(store: HistoryStore, flight_id: int) -> dict[float, dict[s
 
 
 def prediction_error_rows(store: HistoryStore, flight_id: int) -> dict[str, np.ndarray]:
-    """Every prediction row with its error (``error_m``; NaN where not computable)."""
+    """Every prediction row (with its model, state and probability) and its error
+    (``error_m``; NaN where not computable)."""
     tel = store.arrays("telemetry", flight_id, ["t", "lat", "lon", "alt_m"])
     pred = store.arrays("predictions", flight_id,
-                        ["t", "horizon_s", "lat", "lon", "alt_m", "radius_m"])
+                        ["t", "horizon_s", "lat", "lon", "alt_m", "radius_m", "model", "state",
+                         "probability"])
+    for key in ("model", "state"):  # text columns, even when empty or all NULL
+        pred[key] = np.array(["" if v is None or (isinstance(v, float) and math.isnan(v))
+                              else str(v) for v in pred[key]], dtype=object)
     pred["error_m"] = np.full(len(pred["t"]), np.nan)
     good = np.isfinite(tel["lat"]) if len(tel["t"]) else np.array([], bool)
     if len(pred["t"]) == 0 or not good.any():
@@ -413,7 +421,7 @@ def cmd_stats(store: HistoryStore, args: argparse.Namespace) -> str:
             out.append("  prediction error (3-D, against the flight's own later positions):")
             for h, e in s["prediction_error"].items():
                 cov = "" if not math.isfinite(e["coverage"]) else f", envelope covers {100 * e['coverage']:.1f}%"
-                out.append(f"    {h:g} s: median {e['median_m']:.2f} m, 95th pct "
+                out.append(f"    {h:g} s: mean {e['mean_m']:.2f} m, median {e['median_m']:.2f} m, 95th pct "
                            f"{e['p95_m']:.2f} m over {e['n']}{cov}")
         else:
             out.append("  prediction error: not computable (no predictions or no later positions)")

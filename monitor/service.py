@@ -79,10 +79,13 @@ class Service:
         self.processed = 0
         self.started = asyncio.Event()
         self._stop = asyncio.Event()
-        # Fail on a bad plugin name now, with one line, rather than at the first vehicle.
+        # Fail on a bad plugin name or link now, with one line, rather than at the first vehicle.
         for group, name in (("uavmon.classifiers", cfg.pipeline.classifier),
                             ("uavmon.predictors", cfg.pipeline.predictor)):
             registry.load(group, name)
+        self.ingest = MavlinkIngest(cfg.service, self._on_system)
+        self.bus = None
+        self.writer = None
 
     def stop(self) -> None:
         self._stop.set()
@@ -91,23 +94,21 @@ class Service:
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
         self._loop = loop
-        self.bus = Bus(self.cfg.zenoh)
-        self.writer = None
-        if self.cfg.database.path:
-            self.writer = StoreWriter(self.cfg.database.path, self.cfg.database.batch_size,
-                                      self.cfg.database.flush_interval_s)
-            self.writer.start()
-        context = SinkContext(publish=self.bus.publish,
-                              store=_AlertStore(self.writer, self.flights) if self.writer else None,
-                              logger=logging.getLogger("uavmon.alerts"))
-        self.sinks = [registry.load("uavmon.sinks", name)(context) for name in self.cfg.alerts.sinks]
-        self.ingest = MavlinkIngest(self.cfg.service, self._on_system)
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            try:
-                loop.add_signal_handler(sig, self._stop.set)
-            except (NotImplementedError, RuntimeError):  # not the main thread
-                pass
         try:
+            self.bus = Bus(self.cfg.zenoh)
+            if self.cfg.database.path:
+                self.writer = StoreWriter(self.cfg.database.path, self.cfg.database.batch_size,
+                                          self.cfg.database.flush_interval_s)
+                self.writer.start()
+            context = SinkContext(publish=self.bus.publish,
+                                  store=_AlertStore(self.writer, self.flights) if self.writer else None,
+                                  logger=logging.getLogger("uavmon.alerts"))
+            self.sinks = [registry.load("uavmon.sinks", name)(context) for name in self.cfg.alerts.sinks]
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                try:
+                    loop.add_signal_handler(sig, self._stop.set)
+                except (NotImplementedError, RuntimeError):  # not the main thread
+                    pass
             await self.ingest.start()
             watchdog = asyncio.create_task(self._watchdog())
             self.started.set()
@@ -130,7 +131,8 @@ class Service:
                 self.writer.call("end_flight", v.flight_id, v.last_seen_s or now)
         if self.writer:
             await asyncio.to_thread(self.writer.stop, 4.0)
-        self.bus.close()
+        if self.bus is not None:
+            self.bus.close()
         log.info("uavmon stopped: %d updates processed", self.processed)
 
     # ---- vehicles --------------------------------------------------------------------
@@ -225,6 +227,8 @@ class Service:
     # ---- liveness --------------------------------------------------------------------
     def _summary(self, v: Vehicle) -> dict[str, int]:
         out = dict(v.counts)
+        for k, n in v.fuser.counts.items():
+            out[k] = out.get(k, 0) + n
         if v.pipeline is not None:
             for k, n in v.pipeline.summary.items():
                 out[k] = out.get(k, 0) + n

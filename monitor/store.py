@@ -543,7 +543,7 @@ class StoreWriter:
         self.batch_size = batch_size
         self.flush_interval_s = flush_interval_s
         self.max_pending = max_pending
-        self.dropped = 0
+        self.refused = 0  # calls not queued (queue full, or writer not running)
         self.errors = 0
         self.last_error = ""
         self._queue: queue.Queue = queue.Queue(maxsize=max_pending)
@@ -587,6 +587,12 @@ class StoreWriter:
         self._thread = None
 
     @property
+    def dropped(self) -> int:
+        """Calls refused (queue full / not running) plus rows given up after a failed
+        write and its retry."""
+        return self.refused + (self._store.dropped if self._store is not None else 0)
+
+    @property
     def written(self) -> int:
         """Rows written to the database so far."""
         return self._store.written if self._store is not None else 0
@@ -619,14 +625,14 @@ class StoreWriter:
     def _put(self, method: str, args: tuple, future: concurrent.futures.Future | None,
              kwargs: dict | None = None) -> None:
         if self._stopping or self._thread is None:
-            self.dropped += 1
+            self.refused += 1
             if future is not None:
                 future.set_exception(ServiceError("history writer is not running"))
             return
         try:
             self._queue.put_nowait((method, args, future, kwargs or {}))
         except queue.Full:
-            self.dropped += 1
+            self.refused += 1
             if future is not None:
                 future.set_exception(ServiceError("history writer queue full"))
 
@@ -680,7 +686,6 @@ class StoreWriter:
                 store.conn.close()
             except sqlite3.Error:
                 pass
-            self.dropped += store.dropped
 
     def _apply(self, store: HistoryStore, item: tuple) -> None:
         method, args, future, kwargs = item

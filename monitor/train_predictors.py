@@ -31,6 +31,7 @@ import json
 import math
 import sys
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
@@ -205,6 +206,9 @@ def train_bp(x: np.ndarray, y: np.ndarray, seed: int, max_iter: int = 400) -> di
 
     x_mean, x_scale = x.mean(axis=0), x.std(axis=0) + 1e-6
     y_mean, y_scale = y.mean(axis=0), y.std(axis=0) + 1e-6
+    from sklearn.exceptions import ConvergenceWarning
+
+    warnings.filterwarnings("ignore", category=ConvergenceWarning)
     net = MLPRegressor(hidden_layer_sizes=(8,), activation="relu", solver="adam",
                        learning_rate_init=0.001, max_iter=max_iter, random_state=seed,
                        early_stopping=True, validation_fraction=0.15, n_iter_no_change=20,
@@ -247,8 +251,28 @@ def bp_rollout_rms(logs: list[FlightLog], nets: dict[str, dict[str, np.ndarray]]
 
 
 # ------------------------------------------------------------------- state-aware data
+def manoeuvre_totals(logs: list[FlightLog]) -> dict[str, np.ndarray]:
+    """Total heading change (deg) of every true turn and circle segment of the flights."""
+    out: dict[str, list] = {"turn": [], "circle": []}
+    for log in logs:
+        tr = log.truth
+        seg = getattr(tr, "seg_index", None)
+        if seg is None:
+            continue
+        for kind in out:
+            sel = tr.state == kind
+            for s_id in np.unique(seg[sel]):
+                m = sel & (seg == s_id)
+                # Segments cut by the end of the flight are not complete manoeuvres.
+                if m[-1]:
+                    continue
+                out[kind].append(float(np.max(np.abs(tr.seg_turned_deg[m]))))
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
 def sa_dataset(logs: list[FlightLog], windows: Iterable[float], stride_s: float = FIT_STRIDE_S,
-               fade_s: float = 4.0, orbit_min_turn_deg: float = 200.0):
+               fade_s: float = 4.0, orbit_min_turn_deg: float = 200.0,
+               remaining: dict[str, np.ndarray] | None = None):
     """Candidates per window choice, the truth and the states at every fitting point."""
     from plugins.kalman import estimate_kinematics
     from plugins.state_aware import WEIGHT_HORIZONS_S, candidates
@@ -268,7 +292,7 @@ def sa_dataset(logs: list[FlightLog], windows: Iterable[float], stride_s: float 
                 continue
             for w in windows:
                 k = estimate_kinematics(view, w)
-                h, v = candidates(view, k, hs, fade_s, orbit_min_turn_deg)
+                h, v = candidates(view, k, hs, fade_s, orbit_min_turn_deg, str(log.state[end - 1]), remaining)
                 cand_h[w].append(h.astype(np.float32))
                 cand_v[w].append(v.astype(np.float32))
                 resid[w].append(k.resid)
@@ -434,7 +458,11 @@ def run(args: argparse.Namespace) -> int:
     rms = bp_rollout_rms(logs, nets, hs)
 
     # State-aware weights: per recognised state, window and weights per horizon.
-    data = sa_dataset(logs, WINDOW_CHOICES_S)
+    totals = manoeuvre_totals(logs)
+    remaining = {k: sa.remaining_table(v) if len(v) >= 10 else sa.DEFAULT_REMAINING[k] for k, v in totals.items()}
+    print("  manoeuvres: " + ", ".join(f"{k} {len(v)} (median {np.median(v) if len(v) else math.nan:.0f} deg)"
+                                      for k, v in totals.items()), flush=True)
+    data = sa_dataset(logs, WINDOW_CHOICES_S, remaining=remaining)
     prior_h, prior_v = sa.DEFAULT_WEIGHTS
     fitted = fit_state_aware(data, prior_h, prior_v)
     for key, rep in fitted["report"].items():
@@ -449,6 +477,8 @@ def run(args: argparse.Namespace) -> int:
     arrays["sa__w_h"] = fitted["w_h"]
     arrays["sa__w_v"] = fitted["w_v"]
     arrays["sa__rms_m"] = fitted["rms_m"]
+    for kind, tab in remaining.items():
+        arrays[f"sa__remaining_{kind}_deg"] = np.asarray(tab, dtype=float)
     header = {"format": bpnet.PREDICTORS_FORMAT, "version": bpnet.PREDICTORS_VERSION,
               "command": command, "seed": args.seed, "flights": args.flights, "vehicles": args.vehicles,
               "duration_s": args.duration, "param_ranges": "train",

@@ -17,9 +17,13 @@ Label rules (training only):
 
 * a window is used once ``seg_t_s ≥ skip_s`` (default ``WINDOW_S`` + 2 s of response lag)
   after the truth changed state, so it holds the new state only;
-* in the first half revolution of a circle (``seg_turned_deg < 180``) the window is
-  labelled **turn**: a causal monitor cannot tell the start of an orbit from a turn, and
-  the ``turned_deg`` feature then learns the boundary at half a revolution.
+* in the first part of a circle (``seg_turned_deg < CIRCLE_FROM_DEG`` = 150°) the window
+  is labelled **turn**: a causal monitor cannot tell the start of an orbit from a turn,
+  and the ``turned_deg`` feature learns the boundary; turn windows past 150° (turns of
+  150–180°) are left out. The boundary sits before half a revolution on purpose: in the
+  first half revolution "turn" and "circle" are both right (the scoring rule), so calling
+  an orbit from 150° on costs nothing there and lets the hysteresis have switched to
+  "circle" by 180°, where only "circle" is right.
 
 Then ``per_state`` windows per state are drawn (seeded), split 80 %/20 % (stratified),
 standardised, reduced by PCA to 85 % of the variance, and the ten pairwise RBF SVMs are
@@ -54,6 +58,8 @@ DEFAULT_DURATION_S = 600.0
 DEFAULT_SKIP_S = WINDOW_S + 2.0
 DEFAULT_C = 10.0
 VARIANCE_KEPT = 0.85
+#: Orbits are taught as "circle" from this heading change on, turns beyond it are left out.
+CIRCLE_FROM_DEG = 150.0
 RATES_HZ = (2.0, 2.5, 3.0, 4.0, 5.0, 10.0)
 TRAIN_SEED_BASE = 10_000
 TEST_SEED_BASE = 900_000
@@ -230,7 +236,8 @@ def training_labels(u: Updates, skip_s: float = DEFAULT_SKIP_S) -> np.ndarray:
     """Training label per update (state index) or −1 where the update is not used."""
     label = u.state.copy()
     circle, turn = FLIGHT_STATES.index("circle"), FLIGHT_STATES.index("turn")
-    label[(label == circle) & (u.turned_deg < 180.0)] = turn
+    label[(label == circle) & (u.turned_deg < CIRCLE_FROM_DEG)] = turn
+    label[(u.state == turn) & (u.turned_deg >= CIRCLE_FROM_DEG)] = -1
     label[u.seg_t_s < skip_s] = -1
     bad = ~np.all(np.isfinite(u.X), axis=1)
     label[bad] = -1
@@ -377,7 +384,8 @@ def train(plan: TrainingPlan, out: str = "", jobs: int = 1, log=print) -> dict:
     header = dict(
         window_s=WINDOW_S, seed=plan.seed, command=plan.command(out),
         training=dict(per_state=plan.per_state, flights=plan.flights, duration_s=plan.duration_s,
-                      skip_s=plan.skip_s, label_rules="seg_t_s >= skip_s; circle before 180 deg -> turn",
+                      skip_s=plan.skip_s, label_rules=f"seg_t_s >= skip_s; circle before {CIRCLE_FROM_DEG:g} deg -> turn; "
+                                  f"turn past {CIRCLE_FROM_DEG:g} deg left out",
                       windows_available=available, windows_train=int(len(tr)),
                       windows_held_out=int(len(held)), updates=int(len(updates.X))),
         **info,

@@ -39,6 +39,9 @@ _VEL = slice(COL["ve_m_s"], COL["vu_m_s"] + 1)
 _POS = slice(COL["e_m"], COL["u_m"] + 1)
 _REPAIRED = COL["repaired"]
 
+#: Margin for comparing UNIX times (float64 resolves ~2e-7 s at 1.7e9 s).
+TIME_EPS_S = 1e-5
+
 #: chi-square 99.9 % gates for 3 and 6 measured components.
 GATE_NIS = {3: 16.27, 6: 22.46}
 
@@ -167,12 +170,13 @@ class TrackCursor:
         if not len(data):
             return data, False
         t = data[:, 0]
-        restart = (self.last_t == -math.inf or t[0] > self.last_t + 1e-9
-                   or t[-1] < self.last_t - 1e-9)
+        # Times are UNIX seconds (~1.7e9, resolution ~2e-7 s): compare with a µs margin.
+        restart = (self.last_t == -math.inf or t[0] > self.last_t + TIME_EPS_S
+                   or t[-1] < self.last_t - TIME_EPS_S)
         if restart:
             rows = data
         else:
-            rows = data[np.searchsorted(t, self.last_t + 1e-9, side="left"):]
+            rows = data[np.searchsorted(t, self.last_t + TIME_EPS_S, side="left"):]
             if len(rows) and rows[0, 0] - self.last_t > self.max_gap_s:
                 restart = True
         if restart and len(rows):
@@ -431,7 +435,7 @@ def track_velocities(rows: np.ndarray, use_reported_velocity: bool = True) -> tu
 
 
 def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_velocity: bool = True,
-                        turn_window_s: float = 40.0, max_turn_rate_deg_s: float = 40.0) -> Kinematics:
+                        turn_window_s: float = 60.0, max_turn_rate_deg_s: float = 40.0) -> Kinematics:
     """Position, velocity, course, turn rate and their rates over the last ``window_s``.
 
     Position: a robust (glitch rejecting) quadratic fit at the newest row. Velocity: the

@@ -14,7 +14,13 @@ The recognised state chooses the models' parameters and weights them:
   arc), ``ct_fade`` (the turn rate fading with time constant ``fade_s``: a turn that
   will end), ``orbit`` (for an orbit in progress: a circle fitted to the positions of the
   current turning episode once it has turned more than ``orbit_min_turn_deg``, travelled
-  at the current angular rate; otherwise the same as ``ct``).
+  at the ground speed the wind gives each course, fitted over the orbit so far;
+  otherwise the same as ``ct``), and ``ct_rest`` / ``orbit_rest``: the same turn or
+  orbit ended after the turn still expected to come given what has been turned so far
+  (a fading turn rate whose integral is that angle; the orbit left along its tangent).
+  The expected remaining turn is a table learnt from the total turns of the training
+  flights' turn and circle manoeuvres (``remaining_table``); the recognised state picks
+  the circle's table or the turn's.
 * Vertical candidates: ``vz`` (the current vertical speed held), ``vz_fade`` (fading
   with ``fade_s``), ``hold`` (level off now).
 * Centre at horizon h: ``Σ_m w_h[state, h, m] c_m(h)`` and likewise vertically, with
@@ -39,13 +45,25 @@ from monitor.messages import FLIGHT_STATES
 from monitor.protocols import PredictedPath
 from monitor.track import Track
 from plugins.bpnet import DEFAULT_MODEL_PATH, load_predictor_models
-from plugins.kalman import Kinematics, arc_displacements, estimate_kinematics
+from plugins.kalman import Kinematics, arc_displacements, estimate_kinematics, track_velocities
 
-H_MODELS = ("cv", "ct", "ct_fade", "orbit")
+H_MODELS = ("cv", "ct", "ct_fade", "orbit", "ct_rest", "orbit_rest")
 V_MODELS = ("vz", "vz_fade", "hold")
 WEIGHT_KEYS = FLIGHT_STATES + ("any",)
 #: Horizons the weight tables are given at; other horizons are interpolated.
 WEIGHT_HORIZONS_S = tuple(round(0.5 * k, 1) for k in range(1, 21))
+
+#: Turned-so-far grid (deg) of the expected-remaining-turn tables.
+REMAINING_GRID_DEG = np.arange(0.0, 1081.0, 10.0)
+
+
+def _uniform_remaining(lo: float, hi: float) -> np.ndarray:
+    x = REMAINING_GRID_DEG
+    return np.maximum(np.where(x < lo, (lo + hi) / 2.0 - x, (hi - x) / 2.0), 10.0)
+
+
+#: Untrained tables: turns of 30–180°, circles of 1–2.5 revolutions (the state definitions).
+DEFAULT_REMAINING = {"turn": _uniform_remaining(30.0, 180.0), "circle": _uniform_remaining(360.0, 900.0)}
 
 #: Kinematics window per state (s).
 DEFAULT_WINDOWS_S = {"climb": 2.0, "level": 2.0, "circle": 4.0, "turn": 2.0, "descent": 2.0, "any": 2.5}
@@ -57,9 +75,9 @@ def _default_weights() -> tuple[np.ndarray, np.ndarray]:
     wv = np.zeros((n_s, n_h, len(V_MODELS)))
     for i, s in enumerate(WEIGHT_KEYS):
         if s == "circle":
-            wh[i, :, H_MODELS.index("orbit")] = 1.0
+            wh[i, :, H_MODELS.index("orbit_rest")] = 1.0
         elif s == "turn":
-            wh[i, :, H_MODELS.index("ct_fade")] = 1.0
+            wh[i, :, H_MODELS.index("ct_rest")] = 1.0
         elif s == "any":
             wh[i, :, H_MODELS.index("ct")] = 1.0
         else:
@@ -113,13 +131,31 @@ def fading_arc(v_h: np.ndarray, omega: float, taus: np.ndarray, fade_s: float,
     return np.stack([np.interp(taus, edges, e), np.interp(taus, edges, nn)], axis=1)
 
 
+def speed_by_course(speeds: np.ndarray, courses: np.ndarray) -> np.ndarray:
+    """Least-squares ``s(θ) = a + b cos θ + c sin θ`` of ground speed on course.
+
+    In a steady wind a vehicle holding its airspeed flies fastest downwind: to first
+    order in wind/airspeed the ground speed is the airspeed plus the wind component along
+    the course, so (b, c) estimate the wind (east, north) and a the airspeed. Needs the
+    courses to cover a good part of a revolution; returns (a, b, c)."""
+    a = np.stack([np.ones_like(courses), np.cos(courses), np.sin(courses)], axis=1)
+    coef, *_ = np.linalg.lstsq(a, speeds, rcond=None)
+    return coef
+
+
 def orbit_path(track: Track, k: Kinematics, taus: np.ndarray, min_turn_rad: float,
-               max_resid_m: float = 3.0) -> np.ndarray | None:
+               max_resid_m: float = 3.0, step_s: float = 0.25,
+               exit_after_rad: float = math.inf) -> tuple[np.ndarray, np.ndarray] | None:
     """(H, 2) positions along a circle fitted to the current turning episode, or None.
 
     Used once the vehicle has turned more than ``min_turn_rad`` in one sense: the
-    positions of the last ``min(|turned|, 2π)/|ω|`` seconds are fitted by a circle and
-    the vehicle is moved along it at its current angular rate ω."""
+    positions of the last ``min(|turned|, 2π)/|ω|`` seconds are fitted by a circle (the
+    orbit's fixed ground centre and radius), the ground speed is fitted as a function of
+    the course (``speed_by_course``: the wind makes it vary around the orbit, and with it
+    the angular rate), and the vehicle is moved along the circle at that speed, anchored
+    to its current speed. Returns the orbit (H, 2) and the same orbit left along its
+    tangent (straight, at the speed of the exit point) after ``exit_after_rad`` more turn.
+    """
     if abs(k.turned) < min_turn_rad or abs(k.omega) < math.radians(2.0):
         return None
     span_s = min(abs(k.turned), 2.0 * math.pi) / abs(k.omega)
@@ -129,23 +165,88 @@ def orbit_path(track: Track, k: Kinematics, taus: np.ndarray, min_turn_rad: floa
     centre, radius, resid = fit_circle(rows[:, 1:3])
     if not (5.0 < radius < 400.0) or resid > max_resid_m:
         return None
+    sense = 1.0 if k.omega > 0 else -1.0
     rel = k.p0[0:2] - centre
-    phi0 = math.atan2(rel[1], rel[0])
-    phi = phi0 + k.omega * taus
-    return centre + radius * np.stack([np.cos(phi), np.sin(phi)], axis=1)
+    phi = math.atan2(rel[1], rel[0])
+    # Speed along the orbit: a + b cos θ + c sin θ, from the episode's velocities.
+    vel, _ = track_velocities(rows)
+    sp = np.hypot(vel[:, 0], vel[:, 1])
+    ok = sp > 1.0
+    coef = np.array([k.speed_h, 0.0, 0.0])
+    if ok.sum() >= 12 and span_s * abs(k.omega) > math.pi:
+        coef = speed_by_course(sp[ok], np.arctan2(vel[ok, 1], vel[ok, 0]))
+        if not (np.hypot(coef[1], coef[2]) < 0.8 * coef[0]):
+            coef = np.array([k.speed_h, 0.0, 0.0])
+    a, b, c = (float(v) for v in coef)
+    theta_now = phi + sense * math.pi / 2.0
+    a += k.speed_h - (a + b * math.cos(theta_now) + c * math.sin(theta_now))  # anchor to now
+    t_max = float(taus[-1])
+    n = max(1, int(math.ceil(t_max / step_s)))
+    h = t_max / n
+    phis = [phi]
+    for _ in range(n):  # midpoint rule on dφ/dτ = sense · s(θ) / R
+        th = phi + sense * math.pi / 2.0
+        s1 = max(a + b * math.cos(th) + c * math.sin(th), 0.0)
+        mid = phi + 0.5 * h * sense * s1 / radius
+        th = mid + sense * math.pi / 2.0
+        s2 = max(a + b * math.cos(th) + c * math.sin(th), 0.0)
+        phi += h * sense * s2 / radius
+        phis.append(phi)
+    grid = np.arange(n + 1) * h
+    phis_a = np.asarray(phis)
+    phi_h = np.interp(taus, grid, phis_a)
+    orbit = centre + radius * np.stack([np.cos(phi_h), np.sin(phi_h)], axis=1)
+    leave = orbit
+    turned_ahead = np.abs(phis_a - phis_a[0])
+    if turned_ahead[-1] > exit_after_rad:
+        t_exit = float(np.interp(exit_after_rad, turned_ahead, grid))
+        phi_e = phis_a[0] + sense * exit_after_rad
+        th_e = phi_e + sense * math.pi / 2.0
+        s_e = max(a + b * math.cos(th_e) + c * math.sin(th_e), 0.0)
+        p_e = centre + radius * np.array([math.cos(phi_e), math.sin(phi_e)])
+        after = taus > t_exit
+        leave = orbit.copy()
+        leave[after] = p_e + np.outer(taus[after] - t_exit, s_e * np.array([math.cos(th_e), math.sin(th_e)]))
+    return orbit, leave
+
+
+def expected_remaining_deg(turned_deg: float, table: np.ndarray) -> float:
+    """Expected turn still to come (deg) after ``turned_deg``, from a table on
+    ``REMAINING_GRID_DEG`` (the mean of ``total − turned`` over manoeuvres longer than that)."""
+    return float(np.interp(abs(turned_deg), REMAINING_GRID_DEG, table))
+
+
+def remaining_table(totals_deg: np.ndarray, floor_deg: float = 10.0) -> np.ndarray:
+    """``expected_remaining_deg``'s table from the total turns of training manoeuvres."""
+    totals = np.abs(np.asarray(totals_deg, dtype=float))
+    out = np.empty(len(REMAINING_GRID_DEG))
+    for i, x in enumerate(REMAINING_GRID_DEG):
+        longer = totals[totals > x]
+        out[i] = max(float(np.mean(longer - x)), floor_deg) if len(longer) >= 5 else floor_deg
+    return out
 
 
 def candidates(track: Track, k: Kinematics, taus: np.ndarray, fade_s: float = 4.0,
-               orbit_min_turn_deg: float = 200.0) -> tuple[np.ndarray, np.ndarray]:
-    """Horizontal (M_h, H, 2) and vertical (M_v, H) candidate predictions (absolute ENU)."""
+               orbit_min_turn_deg: float = 200.0, state: str = "level",
+               remaining: dict[str, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Horizontal (M_h, H, 2) and vertical (M_v, H) candidate predictions (absolute ENU).
+
+    ``remaining`` holds the expected-remaining-turn tables of turns and circles (learnt);
+    the circle's is used in the circle state, the turn's otherwise."""
+    rem = remaining or DEFAULT_REMAINING
     v_h = k.v[0:2]
     cv = k.p0[0:2] + taus[:, None] * v_h[None, :]
     ct = k.p0[0:2] + arc_displacements(v_h, k.omega, taus)
     ct_fade = k.p0[0:2] + fading_arc(v_h, k.omega, taus, fade_s)
-    orbit = orbit_path(track, k, taus, math.radians(orbit_min_turn_deg))
-    if orbit is None:
-        orbit = ct
-    horiz = np.stack([cv, ct, ct_fade, orbit])
+    to_come = math.radians(expected_remaining_deg(math.degrees(k.turned),
+                                                  rem["circle" if state == "circle" else "turn"]))
+    if abs(k.omega) > 1e-3:
+        ct_rest = k.p0[0:2] + fading_arc(v_h, k.omega, taus, float(np.clip(to_come / abs(k.omega), 0.3, 60.0)))
+    else:
+        ct_rest = cv
+    orbits = orbit_path(track, k, taus, math.radians(orbit_min_turn_deg), exit_after_rad=to_come)
+    orbit, orbit_rest = orbits if orbits is not None else (ct, ct_rest)
+    horiz = np.stack([cv, ct, ct_fade, orbit, ct_rest, orbit_rest])
     u0, vz = k.p0[2], k.v[2]
     vert = np.stack([u0 + vz * taus, u0 + vz * fade_integral(taus, fade_s), np.full(len(taus), u0)])
     return horiz, vert
@@ -172,6 +273,7 @@ class StateAwarePredictor:
         self.windows = dict(DEFAULT_WINDOWS_S)
         rms = np.tile(DEFAULT_RMS_M, (len(WEIGHT_KEYS), 1))
         self.fade_s, self.orbit_min_turn_deg = 4.0, 200.0
+        self.remaining = dict(DEFAULT_REMAINING)
         self.trained = False
         models = None
         if model:
@@ -193,6 +295,12 @@ class StateAwarePredictor:
                         or rms.shape != want):
                     raise ModelFileError(f"{models['path']}: state-aware weights have the wrong shape")
                 self.windows.update({k: float(v) for k, v in sa.get("windows_s", {}).items()})
+                for kind in ("turn", "circle"):
+                    tab = arrays.get(f"sa__remaining_{kind}_deg")
+                    if tab is not None:
+                        if tab.shape != REMAINING_GRID_DEG.shape:
+                            raise ModelFileError(f"{models['path']}: sa__remaining_{kind}_deg has the wrong shape")
+                        self.remaining[kind] = tab.astype(float)
                 self.fade_s = float(sa.get("fade_s", self.fade_s))
                 self.orbit_min_turn_deg = float(sa.get("orbit_min_turn_deg", self.orbit_min_turn_deg))
                 self.trained = True
@@ -224,7 +332,7 @@ class StateAwarePredictor:
         hs = np.asarray(horizons_s, dtype=float)
         key = self.key(state)
         k = self.kinematics(track, state)
-        horiz, vert = candidates(track, k, hs, self.fade_s, self.orbit_min_turn_deg)
+        horiz, vert = candidates(track, k, hs, self.fade_s, self.orbit_min_turn_deg, state, self.remaining)
         w_h, w_v, rms = self._weights_at(key, hs)
         centres = combine(horiz, vert, w_h, w_v)
         sigma = np.hypot(rms, k.resid)

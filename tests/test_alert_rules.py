@@ -3,8 +3,9 @@ hysteresis, no flapping, breach at once), FENCE_STATUS fields and the sinks."""
 
 from __future__ import annotations
 
+import json
 import logging
-import math
+import time
 
 import numpy as np
 import pytest
@@ -81,6 +82,20 @@ def test_advisory_time_is_when_the_envelope_first_reaches():
     a = assess(scene, p, H, p + H[:, None] * np.array([0.0, 2.0, 0.0]), r, 2.0)
     assert a.observed[0] == ADVISORY
     assert a.time_to_breach_s[0] == pytest.approx(50.0 / 7.0)
+
+
+def test_keep_in_polygon_warns_before_the_vehicle_leaves_it():
+    lat, lon, _ = FRAME.to_geodetic(np.array([-100.0, 100.0, 100.0, -100.0]),
+                                    np.array([-100.0, -100.0, 100.0, 100.0]), 0.0)
+    area = polygon_fence("square", "inclusion", list(zip(lat.tolist(), lon.tolist())))
+    gm = GeofenceMonitor(6, [area])
+    out = []
+    for i in range(40):  # east at 10 m/s from e = 40: the edge (e = 100) is 6 s ahead
+        out += step(gm, 0.1 * i, [40 + i, 0, 50], [10, 0, 0], radii(0.5, 0.2))
+    assert out[0].level == "warning" and out[0].fence == "square"
+    assert out[0].time_to_breach_s == pytest.approx(6.0 - 0.1, abs=1e-6)
+    assert out[0].distance_m == pytest.approx(59.0)
+    assert "predicted to breach inclusion 'square' in 5.9 s (59 m)" in out[0].message
 
 
 def test_no_path_still_checks_breach():
@@ -332,3 +347,94 @@ def test_sinks_are_registered_entry_points():
     from monitor import registry
     for name, cls in (("zenoh", ZenohSink), ("database", DatabaseSink), ("log", LogSink)):
         assert registry.load("uavmon.sinks", name) is cls
+
+
+# --------------------------------------------------------------------------- through the pipeline
+
+
+def _fly_pipeline(fence, positions):
+    from monitor import config
+    from monitor.messages import TelemetrySample
+    from monitor.pipeline import VehiclePipeline
+
+    pipe = VehiclePipeline(1, config.load(), fences=[fence])
+    out = []
+    for i, (e, n) in enumerate(positions):
+        lat, lon, alt = FRAME.to_geodetic(e, n, 50.0)
+        vn = 10.0 * (positions[min(i + 1, len(positions) - 1)][1] - positions[max(i - 1, 0)][1]) / 2.0
+        sample = TelemetrySample(1, T0 + 0.1 * i, float(lat), float(lon), float(alt),
+                                 vn_m_s=vn, ve_m_s=0.0, vd_m_s=0.0)
+        step = pipe.process(sample)
+        if step is not None:
+            out += [(0.1 * i, a) for a in step.alerts]
+    return out, pipe
+
+
+def test_pipeline_raises_advisory_warning_breach_then_clear():
+    n = [10.0 * 0.1 * i for i in range(300)]  # north at 10 m/s for 30 s, then back
+    n += [n[-1] - 10.0 * 0.1 * i for i in range(300)]
+    out, _ = _fly_pipeline(zone(0, 380, 100), [(0.0, x) for x in n])
+    seen = [a.level for _, a in out]
+    firsts = [lv for k, lv in enumerate(seen) if k == 0 or seen[k - 1] != lv]
+    assert firsts[0] in ("advisory", "warning") and "breach" in firsts and firsts[-1] == "clear"
+    assert firsts.index("warning") < firsts.index("breach")
+    t_breach = next(t for t, a in out if a.level == "breach")
+    assert t_breach <= 28.0 + 1.0  # the edge (n = 280 m) is reached at 28 s
+
+
+def test_a_gps_glitch_the_preprocessing_rejects_raises_no_alert():
+    # Flying north 20 m beside a zone; a 0.4 s GPS jump of 45 m east lands inside it.
+    positions = [(45.0 if 195 <= i < 199 else 0.0, 1.0 * i) for i in range(300)]  # 10 m/s
+    out, pipe = _fly_pipeline(zone(60, 200, 40), positions)
+    assert pipe.summary.get("accepted", 0) > 0
+    assert [a.level for _, a in out if a.level == "breach"] == []
+
+
+# --------------------------------------------------------------------------- through the service
+
+
+@pytest.mark.integration
+def test_service_alerts_a_simulated_breach_over_zenoh(tmp_path, udp_port):
+    """Simulator → UDP → MAVSDK → pipeline → Zenoh: advisory, warning and breach in that
+    order on a separate session, then the clear once the vehicle has left the zone."""
+    import sqlite3
+
+    from monitor.sim import SimSpec, send_udp
+
+    from .conftest import free_port
+    from .test_service_e2e import Collector, start_service, stop_service, wait_listening
+
+    zone_enu = (300.0, 250.0, 60.0)
+    spec = SimSpec(vehicles=1, seed=21, duration_s=90.0, vehicle_types=("multicopter",),
+                   scenario="breach", zone=zone_enu)
+    home = LocalFrame(*spec.home)
+    lat, lon, _ = home.to_geodetic(zone_enu[0], zone_enu[1], 0.0)
+    fence_file = tmp_path / "zone.geojson"
+    fence_file.write_text(json.dumps({"type": "FeatureCollection", "features": [{
+        "type": "Feature", "properties": {"name": "zone", "type": "exclusion", "radius_m": zone_enu[2]},
+        "geometry": {"type": "Point", "coordinates": [float(lon), float(lat)]}}]}))
+    zport, db = free_port(2), str(tmp_path / "alerts.db")
+    proc = start_service(udp_port, zport, db, "--geofence", str(fence_file))
+    session = wait_listening(proc, zport)
+    got = Collector()
+    sub = session.declare_subscriber("uavmon/vehicle/*/alert", got)
+    time.sleep(0.5)
+    try:
+        send_udp(spec, "127.0.0.1", udp_port, speed=3.0)
+        time.sleep(1.0)
+    finally:
+        code, _, out = stop_service(proc)
+        sub.undeclare(), session.close()
+    assert code == 0, out
+    alerts = got.of("alert")
+    levels = [a["level"] for a in alerts]
+    assert {"advisory", "warning", "breach", "clear"} <= set(levels), levels
+    first = {lv: levels.index(lv) for lv in set(levels)}
+    assert first["advisory"] < first["warning"] < first["breach"], levels
+    assert "clear" in levels[first["breach"]:], levels
+    assert alerts[0]["fence"] == "zone" and alerts[0]["vehicle_id"] == 1
+    breach = next(a for a in alerts if a["level"] == "breach")
+    assert breach["breach_type"] == 3 and breach["breach_count"] == 1
+    con = sqlite3.connect(db)
+    rows = con.execute("SELECT id, level, cleared_t FROM alerts").fetchall()
+    assert rows and any(cleared is not None for _, _, cleared in rows)

@@ -30,13 +30,12 @@ def test_global_position_fused_with_latest_attitude_and_pressure():
     ("GLOBAL_POSITION_INT", {**GPI, "lat": 0, "lon": 0}, "no_fix"),
     ("GLOBAL_POSITION_INT", {**GPI, "lat": 950000000}, "out_of_range"),
     ("GLOBAL_POSITION_INT", {**GPI, "alt": 90_000_000}, "out_of_range"),
-    ("GLOBAL_POSITION_INT", {**GPI, "vx": 30000}, "out_of_range"),
     ("GLOBAL_POSITION_INT", {k: v for k, v in GPI.items() if k != "lat"}, "missing_field"),
     ("ATTITUDE", dict(roll=float("nan"), pitch=0.0, yaw=0.0), "non_finite"),
     ("ATTITUDE", dict(roll=0.0, pitch=float("inf"), yaw=0.0), "non_finite"),
     ("SCALED_PRESSURE", dict(press_abs=5000.0), "out_of_range"),
     ("SCALED_PRESSURE", dict(press_abs="x"), "bad_field"),
-], ids=["no-fix", "lat-95", "alt-90km", "speed-300", "no-lat", "nan-roll", "inf-pitch",
+], ids=["no-fix", "lat-95", "alt-90km", "no-lat", "nan-roll", "inf-pitch",
         "pressure-5000", "pressure-text"])
 def test_rejections_name_their_reason(name, fields, reason):
     with pytest.raises(TelemetryRejected) as e:
@@ -69,3 +68,12 @@ def test_fuzz_only_rejects_never_crashes(fields, name):
     if s is not None:
         assert all(math.isfinite(v) for v in (s.lat_deg, s.lon_deg, s.alt_m))
         assert -90 <= s.lat_deg <= 90 and -180 <= s.lon_deg <= 180
+
+
+@pytest.mark.parametrize("vx", [30000, "junk", None, float("nan")], ids=["300m_s", "text", "absent", "nan"])
+def test_bad_velocity_keeps_the_position(vx):
+    fields = {**GPI, "vx": vx} if vx is not None else {k: v for k, v in GPI.items() if k != "vx"}
+    f = TelemetryFuser(1)
+    s = f.update("GLOBAL_POSITION_INT", fields, 1.0)
+    assert s.lat_deg == pytest.approx(47.397742) and math.isnan(s.vn_m_s) and s.ve_m_s == -1.0
+    assert f.counts == {"velocity_absent" if vx is None else "velocity_garbage": 1}

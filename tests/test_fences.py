@@ -130,6 +130,13 @@ def test_describe_says_what_was_understood(tmp_path):
     assert describe([]) == "no fences"
 
 
+def test_parse_fences_takes_a_decoded_document():
+    fences = parse_fences(VALID, "inline")
+    assert [f.source for f in fences][:2] == ["inline: feature 0 ('area')", "inline: feature 1 ('roof')"]
+    with pytest.raises(FenceError, match="^inline: feature 1 \\('roof'\\): unknown type"):
+        parse_fences(_mutated(_set(1, type="fence")), "inline")
+
+
 def test_empty_collection_and_plan_without_fence(tmp_path):
     assert load_fences(write(tmp_path, collection())) == []
     assert load_fences(write(tmp_path, {"fileType": "Plan", "mission": {}}, "m.plan")) == []

@@ -97,3 +97,12 @@ def test_real_log_into_the_history_store(log, tmp_path):
         [row] = store.flights()
         assert row["samples"] == len(samples)
         assert store.summary(flight) == report
+
+
+def test_garbage_inside_a_real_dataflash_log_is_skipped_and_counted(tmp_path):
+    data = _path("ardupilot_sitl_plane.bin").read_bytes()
+    bad = tmp_path / "garbage.bin"
+    bad.write_bytes(data[:50_000] + b"\x00" * 100 + data[50_000:])
+    name, samples, report, damage = _read(bad)
+    assert name == "dataflash" and report["bad_record"] == 1
+    assert len(samples) >= 20 and "truncated" in damage

@@ -101,7 +101,8 @@ def _check_definitions(truths):
             elif state == "turn":
                 turned = tr.seg_turned_deg[m].max()
                 duration = tr.seg_t_s[m][-1] + 1.0 / 10.0
-                assert 30.0 <= turned <= 180.0, (ident, turned)
+                step = float(np.median(np.diff(tr.t_unix_s)))  # the last sample may precede the end
+                assert 30.0 <= turned + 30.0 * step and turned <= 180.0, (ident, turned)
                 assert 5.0 <= turned / duration <= 30.0, (ident, turned / duration)
                 assert (np.abs(vu) < 0.3).all(), ident
             elif state == "circle":

@@ -623,3 +623,43 @@ def test_ulog_truncated_mid_message(tmp_path):
         for s in ULogSource().read(str(cut), {}):
             seen.append(s)
     assert len(seen) == 49
+
+
+def test_ulog_ekf_position_while_the_gps_has_no_fix_is_unhealthy(tmp_path):
+    from monitor.sources.ulog import ULogSource
+
+    w = ULogWriter()
+    w.topic("vehicle_gps_position", GPS_FIELDS)
+    w.topic("vehicle_global_position", [("uint64_t", "timestamp"), ("double", "lat"),
+                                        ("double", "lon"), ("float", "alt"),
+                                        ("uint8_t", "dead_reckoning")])
+    for i in range(50):
+        boot_us = 20_000_000 + i * 200_000
+        lat, lon, alt = position_north(i * 0.2)
+        w.add("vehicle_gps_position", timestamp=boot_us - 1000,
+              time_utc_usec=int((BOOT_UNIX + boot_us * 1e-6) * 1e6),
+              lat=int(lat * 1e7), lon=int(lon * 1e7), alt=int(alt * 1e3), vel_n_m_s=10.0,
+              vel_e_m_s=0.0, vel_d_m_s=0.0, fix_type=0 if 20 <= i < 30 else 3, vel_ned_valid=1)
+        w.add("vehicle_global_position", timestamp=boot_us, lat=lat, lon=lon, alt=alt,
+              dead_reckoning=1 if i == 40 else 0)
+    path = w.write(tmp_path / "ekf.ulg")
+    report: dict[str, int] = {}
+    samples = list(ULogSource().read(path, report))
+    assert report["unhealthy_fix"] == 11 and len(samples) == 39
+    assert samples[0].lat_deg == pytest.approx(LAT0)  # the EKF's position, as a double
+
+
+def test_dataflash_pos_while_the_gps_has_no_fix_is_unhealthy(tmp_path):
+    lines = [DF_FORMATS, "FMT, 133, 31, POS, QLLf, TimeUS,Lat,Lng,Alt\n"]
+    for i in range(40):
+        t_us = 10_000_000 + i * 100_000
+        lat = position_north(i * 0.1)[0]
+        if i % 2 == 0:
+            lines.append(_gps_line(t_us - 1000, 1 if 10 <= i < 20 else 3, lat))
+        lines.append(f"POS, {t_us}, {lat:.7f}, {LON0:.7f}, {ALT0:.2f}\n")
+    path = tmp_path / "pos.log"
+    path.write_text("".join(lines))
+    report: dict[str, int] = {}
+    samples = list(DataFlashSource().read(str(path), report))
+    assert report["unhealthy_fix"] == 10 and len(samples) == 30
+    assert samples[0].vn_m_s == pytest.approx(10.0)  # velocity from the GPS

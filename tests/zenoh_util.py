@@ -31,16 +31,19 @@ ROOT = Path(__file__).resolve().parents[1]
 DEPLOY_ZENOH = ROOT / "deploy" / "zenoh"
 
 # The router: a config file (or "-"), overrides as a JSON object {key: value}, then it serves
-# until its stdin closes or it is killed. "ready" on stdout once its listener is bound.
+# until its stdin closes or it is killed. "ready" on stdout once its listener is bound; its
+# logs (RUST_LOG) go to stderr.
 _ROUTER_MAIN = r"""
-import json, sys, zenoh
+import json, os, sys, zenoh
+ready = os.fdopen(os.dup(1), "w")
+os.dup2(2, 1)  # Zenoh logs on stdout: send them to the log file with stderr
 zenoh.init_log_from_env_or("error")
 path, overrides = sys.argv[1], json.loads(sys.argv[2])
 conf = zenoh.Config.from_file(path) if path != "-" else zenoh.Config()
 for key, value in overrides.items():
     conf.insert_json5(key, json.dumps(value))
 session = zenoh.open(conf)
-print("ready", flush=True)
+print("ready", file=ready, flush=True)
 try:
     sys.stdin.read()
 except KeyboardInterrupt:

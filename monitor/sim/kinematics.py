@@ -123,99 +123,92 @@ def fly(params: VehicleParams, start: KinState, planner: Planner, duration_s: fl
     k_w = 1.0 - math.exp(-dt / params.tau_turn_s)
     bank_max = params.bank_max_rad
     sin, cos, sqrt, atan, tan, atan2 = math.sin, math.cos, math.sqrt, math.atan, math.tan, math.atan2
+    half_pi = math.pi / 2
 
-    t, e, n, u = start.t_s, start.e_m, start.n_m, start.u_m
+    t0 = start.t_s
+    e, n, u = start.e_m, start.n_m, start.u_m
     psi, v, vz = start.course_rad, start.speed_m_s, start.vz_m_s
     omega, phi = start.turn_rate_rad_s, start.bank_rad
 
-    out_t, out_e, out_n, out_u, out_psi, out_vg, out_vz, out_phi = ([] for _ in range(8))
-    out_seg, out_code, out_segt, out_turn = [], [], [], []
+    rows: list[tuple[float, ...]] = []
+    append = rows.append
     segments: list[Segment] = []
-    seg_starts: list[float] = []
+    seg_steps: list[int] = []
     steps = int(math.ceil(duration_s / dt)) + 1
-
-    seg = None
-    seg_i = -1
     step = 0
     while step < steps:
+        seg = planner.next(KinState(t0 + step * dt, e, n, u, psi, v, vz, omega, phi))
         if seg is None:
-            state = KinState(t, e, n, u, psi, v, vz, omega, phi)
-            seg = planner.next(state)
-            if seg is None:
-                break
-            segments.append(seg)
-            seg_starts.append(t)
-            seg_i += 1
-            seg_t0, psi0 = t, psi
-            code = STATE_CODE[seg.state]
-            is_circle = seg.state == "circle"
-            is_turn = seg.state == "turn"
-            sgn = seg.direction if is_circle else (1 if seg.turn_rate_rad_s >= 0 else -1)
-            goal = math.radians(seg.turn_deg)
-            if is_circle:
-                side = psi + sgn * math.pi / 2
-                ce, cn = e + seg.radius_m * sin(side), n + seg.radius_m * cos(side)
-                radius = seg.radius_m
-                soft = 0.5 * radius + 10.0
-        # Ground speed along the current course.
-        if fixed_wing:
-            sp, cp = sin(psi), cos(psi)
-            w_par = we * sp + wn * cp
-            w_perp = we * cp - wn * sp
-            vg = w_par + sqrt(max(v * v - w_perp * w_perp, 1.0))
-        else:
-            vg = v
-        # Commanded course rate.
+            break
+        segments.append(seg)
+        seg_steps.append(step)
+        psi0 = psi
+        is_circle = seg.state == "circle"
+        is_turn = seg.state == "turn"
+        sgn = seg.direction if is_circle else (1 if seg.turn_rate_rad_s >= 0 else -1)
+        goal = math.radians(seg.turn_deg)
+        last = steps if not math.isfinite(seg.duration_s) else \
+            min(steps, step + max(1, int(math.ceil(seg.duration_s / dt - 1e-6))))
+        v_cmd, vz_cmd, rate_cmd = seg.speed_m_s, seg.vz_m_s, seg.turn_rate_rad_s
         if is_circle:
-            re, rn = e - ce, n - cn
-            r = sqrt(re * re + rn * rn)
-            bearing = atan2(re, rn)
-            desired = bearing + sgn * (math.pi / 2 + atan((r - radius) / soft))
-            omega_cmd = sgn * vg / radius + 0.6 * _wrap_pi(desired - psi)
-        elif is_turn:
-            omega_cmd = seg.turn_rate_rad_s
-        else:
-            omega_cmd = 0.0
-        # Record the state at t, then step.
-        seg_t = t - seg_t0
-        out_t.append(t); out_e.append(e); out_n.append(n); out_u.append(u)
-        out_psi.append(psi); out_vg.append(vg); out_vz.append(vz); out_phi.append(phi)
-        out_seg.append(seg_i); out_code.append(code); out_segt.append(seg_t)
-        out_turn.append(abs(psi - psi0))
-        if fixed_wing:
-            phi_cmd = atan(vg * omega_cmd / G_M_S2)
-            if phi_cmd > bank_max:
-                phi_cmd = bank_max
-            elif phi_cmd < -bank_max:
-                phi_cmd = -bank_max
-            phi += (phi_cmd - phi) * k_w
-            omega = G_M_S2 * tan(phi) / max(vg, 1.0)
-        else:
-            omega += (omega_cmd - omega) * k_w
-        v += (seg.speed_m_s - v) * k_v
-        vz += (seg.vz_m_s - vz) * k_z
-        e += vg * sin(psi) * dt
-        n += vg * cos(psi) * dt
-        u += vz * dt
-        psi += omega * dt
-        t += dt
-        step += 1
-        seg_t = t - seg_t0
-        if is_circle or is_turn:
-            if sgn * (psi - psi0) >= goal or seg_t >= seg.duration_s:
-                seg = None
-        elif seg_t >= seg.duration_s - 1e-9:
-            seg = None
+            side = psi + sgn * half_pi
+            ce, cn = e + seg.radius_m * sin(side), n + seg.radius_m * cos(side)
+            radius = seg.radius_m
+            soft = 0.5 * radius + 10.0
+        while step < last:
+            sp, cp = sin(psi), cos(psi)
+            if fixed_wing:
+                w_perp = we * cp - wn * sp
+                vg = we * sp + wn * cp + sqrt(max(v * v - w_perp * w_perp, 1.0))
+            else:
+                vg = v
+            append((e, n, u, psi, vg, vz, phi))
+            if is_circle:
+                re, rn = e - ce, n - cn
+                r = sqrt(re * re + rn * rn)
+                desired = atan2(re, rn) + sgn * (half_pi + atan((r - radius) / soft))
+                err = (desired - psi + math.pi) % (2.0 * math.pi) - math.pi
+                omega_cmd = sgn * vg / radius + 0.6 * err
+            elif is_turn:
+                omega_cmd = rate_cmd
+            else:
+                omega_cmd = 0.0
+            if fixed_wing:
+                phi_cmd = atan(vg * omega_cmd / G_M_S2)
+                if phi_cmd > bank_max:
+                    phi_cmd = bank_max
+                elif phi_cmd < -bank_max:
+                    phi_cmd = -bank_max
+                phi += (phi_cmd - phi) * k_w
+                omega = G_M_S2 * tan(phi) / (vg if vg > 1.0 else 1.0)
+            else:
+                omega += (omega_cmd - omega) * k_w
+            v += (v_cmd - v) * k_v
+            vz += (vz_cmd - vz) * k_z
+            e += vg * sp * dt
+            n += vg * cp * dt
+            u += vz * dt
+            psi += omega * dt
+            step += 1
+            if (is_circle or is_turn) and sgn * (psi - psi0) >= goal:
+                break
 
-    psi_a = np.array(out_psi)
-    vg_a = np.array(out_vg)
+    arr = np.array(rows, dtype=float).reshape(-1, 7)
+    count = len(arr)
+    t_s = t0 + np.arange(count) * dt
+    starts = np.array(seg_steps, dtype=np.int64)
+    seg_index = (np.searchsorted(starts, np.arange(count), side="right") - 1).astype(np.int32)
+    codes = np.array([STATE_CODE[sg.state] for sg in segments], dtype=np.int8)
+    psi_a, vg_a = arr[:, 3], arr[:, 4]
     return KinTrack(
-        t_s=np.array(out_t), e_m=np.array(out_e), n_m=np.array(out_n), u_m=np.array(out_u),
-        ve_m_s=vg_a * np.sin(psi_a), vn_m_s=vg_a * np.cos(psi_a), vu_m_s=np.array(out_vz),
-        course_rad=psi_a, groundspeed_m_s=vg_a, bank_rad=np.array(out_phi),
-        seg_index=np.array(out_seg, dtype=np.int32), state_code=np.array(out_code, np.int8),
-        seg_t_s=np.array(out_segt), seg_turned_deg=np.degrees(np.array(out_turn)),
-        wind_en_m_s=(we, wn), segments=tuple(segments), seg_start_s=np.array(seg_starts),
+        t_s=t_s, e_m=arr[:, 0].copy(), n_m=arr[:, 1].copy(), u_m=arr[:, 2].copy(),
+        ve_m_s=vg_a * np.sin(psi_a), vn_m_s=vg_a * np.cos(psi_a), vu_m_s=arr[:, 5].copy(),
+        course_rad=psi_a.copy(), groundspeed_m_s=vg_a.copy(), bank_rad=arr[:, 6].copy(),
+        seg_index=seg_index, state_code=codes[seg_index] if count else codes[:0],
+        seg_t_s=(np.arange(count) - starts[seg_index]) * dt if count else np.zeros(0),
+        seg_turned_deg=np.degrees(np.abs(psi_a - psi_a[starts[seg_index]])) if count
+        else np.zeros(0),
+        wind_en_m_s=(we, wn), segments=tuple(segments), seg_start_s=t0 + starts * dt,
     )
 
 

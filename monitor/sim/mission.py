@@ -24,7 +24,7 @@ mission continues but keeps ≥ 40 m from the zone's edge):
 * ``nearmiss``: passes 18–36 m outside the edge: straight, after a turn, or circling beside
   the zone (the closest point of the orbit 18–36 m outside the edge).
 * ``return``: a straight approach towards the zone, then a 150–180° turn back whose
-  closest point is 6–14 m outside the edge, and away.
+  closest point is 6–12 m outside the edge, and away.
 * ``level``: one straight level leg for the whole flight.
 """
 
@@ -133,9 +133,10 @@ class SegmentMaker:
 class RandomPlanner:
     """A random mission of the five states (see the module docstring for its rules).
 
-    ``keep_out`` = (e_m, n_m, radius_m) is a disk the mission does not enter: a straight
-    leg that would pass inside it is replaced by a turn away, a circle that would overlap
-    it turns the other way or is skipped.
+    ``keep_out`` = (e_m, n_m, radius_m) is a disk the mission stays out of: every
+    candidate segment's nominal path (straight line, arc or orbit, ignoring lags) is
+    checked against it, straight legs are shortened to stop before it, and when no
+    random candidate is clear a turn away from it is flown.
     """
 
     def __init__(self, params: VehicleParams, rng: np.random.Generator, split: str,
@@ -152,75 +153,96 @@ class RandomPlanner:
         self.prev = seg.state
         return seg
 
-    def _straight_hits_keep_out(self, st: KinState, length_m: float) -> bool:
+    # --- geometry of a candidate, for the keep-out check ---------------------------
+    def _vg_max(self, speed: float) -> float:
+        return speed + (self.maker.wind_m_s if self.maker.fixed_wing else 0.0)
+
+    def _path(self, st: KinState, segs: list[Segment]) -> np.ndarray:
+        """Nominal (E, N) points of the segments flown from ``st`` (no lags)."""
+        e, n, psi = st.e_m, st.n_m, st.course_rad
+        pts = [(e, n)]
+        for seg in segs:
+            vg = self._vg_max(seg.speed_m_s)
+            if seg.state == "turn":
+                rho = vg / max(abs(seg.turn_rate_rad_s), 1e-3)
+                sgn = 1 if seg.turn_rate_rad_s >= 0 else -1
+                ce, cn = e + sgn * rho * math.cos(psi), n - sgn * rho * math.sin(psi)
+                for a in np.linspace(0.0, math.radians(seg.turn_deg), 12):
+                    h = psi + sgn * a
+                    pts.append((ce - sgn * rho * math.cos(h), cn + sgn * rho * math.sin(h)))
+                psi += sgn * math.radians(seg.turn_deg)
+                e, n = pts[-1]
+            elif seg.state == "circle":
+                sgn = seg.direction
+                ce = e + sgn * seg.radius_m * math.cos(psi)
+                cn = n - sgn * seg.radius_m * math.sin(psi)
+                for a in np.linspace(0.0, 2 * math.pi, 24):
+                    pts.append((ce + seg.radius_m * math.sin(a), cn + seg.radius_m * math.cos(a)))
+            else:
+                length = vg * seg.duration_s + 30.0
+                for f in np.linspace(0.0, 1.0, 12)[1:]:
+                    pts.append((e + f * length * math.sin(psi), n + f * length * math.cos(psi)))
+                e, n = e + (length - 30.0) * math.sin(psi), n + (length - 30.0) * math.cos(psi)
+        return np.array(pts)
+
+    def _clearance(self, st: KinState, segs: list[Segment]) -> float:
+        """How far the candidate stays outside the keep-out disk (negative: it enters)."""
         if self.keep_out is None:
-            return False
+            return math.inf
         ce, cn, radius = self.keep_out
-        de, dn = math.sin(st.course_rad), math.cos(st.course_rad)
-        re, rn = ce - st.e_m, cn - st.n_m
-        along = min(max(re * de + rn * dn, 0.0), length_m)
-        return math.hypot(re - along * de, rn - along * dn) < radius
+        pts = self._path(st, segs)
+        here = math.hypot(st.e_m - ce, st.n_m - cn)
+        # Already within the margin (just after the scripted part): only do not go closer.
+        limit = min(radius, here - 1.0)
+        return float(np.min(np.hypot(pts[:, 0] - ce, pts[:, 1] - cn))) - limit
 
-    def _turn_away(self, st: KinState, speed: float) -> Segment:
-        ce, cn, _ = self.keep_out  # type: ignore[misc]
-        away = math.atan2(st.e_m - ce, st.n_m - cn)
-        diff = _wrap_pi(away - st.course_rad)
-        angle = min(170.0, max(35.0, abs(math.degrees(diff))))
-        return self.maker.turn(speed, angle, 1 if diff >= 0 else -1)
+    def _shorten(self, st: KinState, seg: Segment, min_s: float) -> Segment:
+        """A straight segment cut so that it stops before the keep-out disk."""
+        if self.keep_out is None or seg.state in ("turn", "circle"):
+            return seg
+        duration = seg.duration_s
+        while duration > min_s and self._clearance(st, [_with_duration(seg, duration)]) < 0:
+            duration = max(min_s, duration * 0.7)
+        return _with_duration(seg, duration)
 
-    def _circle_fits(self, st: KinState, circle: Segment, direction: int) -> bool:
-        if self.keep_out is None:
-            return True
-        ce, cn, radius = self.keep_out
-        side = st.course_rad + direction * math.pi / 2
-        oe = st.e_m + circle.radius_m * math.sin(side)
-        on = st.n_m + circle.radius_m * math.cos(side)
-        # The run-in moves the vehicle on before the orbit starts; allow for it.
-        run = circle.speed_m_s * 12.0 + 20.0
-        return math.hypot(oe - ce, on - cn) > radius + 1.5 * circle.radius_m + run
+    def _escape(self, st: KinState, speed: float) -> list[Segment]:
+        """The clearest turn (after a straight leg) or short level leg (after a turn)."""
+        m = self.maker
+        if self.prev in ("turn", "circle"):
+            return [m.level(5.0, speed)]
+        best, best_c = None, -math.inf
+        for angle in (60.0, 90.0, 120.0, 150.0, 170.0):
+            for sign in (1, -1):
+                seg = m.turn(speed, angle, sign)
+                c = self._clearance(st, [seg, m.level(5.0, speed)])
+                if c > best_c:
+                    best, best_c = seg, c
+        return [best]  # type: ignore[list-item]
 
-    def next(self, st: KinState) -> Segment | None:
-        if self.pending:
-            return self._emit(self.pending.popleft())
+    # --- choosing the next segment ------------------------------------------------
+    def _candidate(self, st: KinState, speed: float) -> list[Segment]:
         m, r, p = self.maker, self.rng, self.p
-        speed = m.cruise()
         prev = self.prev
         if prev in ("turn", "circle", None):
-            choices = ["level", "climb", "descent"]
-            weights = [0.5, 0.25, 0.25]
+            choices, weights = ["level", "climb", "descent"], [0.5, 0.25, 0.25]
         elif prev in ("climb", "descent"):
-            choices = ["level", "turn", "circle"]
-            weights = [0.5, 0.3, 0.2]
+            choices, weights = ["level", "turn", "circle"], [0.5, 0.3, 0.2]
         else:
-            choices = ["climb", "descent", "turn", "circle"]
-            weights = [0.2, 0.2, 0.3, 0.3]
+            choices, weights = ["climb", "descent", "turn", "circle"], [0.2, 0.2, 0.3, 0.3]
         pick = choices[int(r.choice(len(choices), p=np.array(weights) / sum(weights)))]
         straight_prev = prev in ("level", "climb", "descent")
         # Head for home when far out (only from a straight leg: turns need straight legs).
-        dist_home = math.hypot(st.e_m, st.n_m)
-        if self.home_return and straight_prev and dist_home > p.max_home_m:
+        if self.home_return and straight_prev and math.hypot(st.e_m, st.n_m) > p.max_home_m:
             bearing = math.atan2(-st.e_m, -st.n_m)
             diff = _wrap_pi(bearing - st.course_rad)
             if abs(math.degrees(diff)) > 30.0:
                 angle = min(170.0, max(35.0, abs(math.degrees(diff))))
-                return self._emit(m.turn(speed, angle, 1 if diff >= 0 else -1))
+                return [m.turn(speed, angle, 1 if diff >= 0 else -1)]
             pick = "level"
         if pick == "circle":
-            direction = 1 if r.random() < 0.5 else -1
-            run_in, circle = m.circle_pair(direction)
-            if not self._circle_fits(st, circle, direction):
-                circle = Segment(circle.state, circle.speed_m_s, 0.0, circle.duration_s,
-                                 circle.turn_deg, 0.0, circle.radius_m, -direction)
-                if not self._circle_fits(st, circle, -direction):
-                    pick = "level"
-            if pick == "circle":
-                self.pending.append(circle)
-                return self._emit(run_in)
+            return list(m.circle_pair())
         if pick == "turn":
-            if self.keep_out is not None and straight_prev \
-                    and self._straight_hits_keep_out(st, 300.0):
-                return self._emit(self._turn_away(st, speed))
-            return self._emit(m.turn(speed))
+            return [m.turn(speed)]
         seg: Segment | None = None
         if pick == "climb":
             seg = m.vertical(True, p.max_alt_m - st.u_m, speed)
@@ -228,10 +250,25 @@ class RandomPlanner:
             seg = m.vertical(False, st.u_m - p.min_alt_m, speed)
         if seg is None:
             seg = m.level(speed=speed)
-        if self.keep_out is not None and prev not in ("turn", "circle", None) \
-                and self._straight_hits_keep_out(st, seg.speed_m_s * seg.duration_s + 60.0):
-            return self._emit(self._turn_away(st, speed))
-        return self._emit(seg)
+        return [self._shorten(st, seg, 8.0 if seg.state != "level" else 5.0)]
+
+    def next(self, st: KinState) -> Segment | None:
+        if self.pending:
+            return self._emit(self.pending.popleft())
+        speed = self.maker.cruise()
+        for _ in range(12):
+            segs = self._candidate(st, speed)
+            if self._clearance(st, segs) >= 0.0:
+                break
+        else:
+            segs = self._escape(st, speed)
+        self.pending.extend(segs[1:])
+        return self._emit(segs[0])
+
+
+def _with_duration(seg: Segment, duration_s: float) -> Segment:
+    return Segment(seg.state, seg.speed_m_s, seg.vz_m_s, duration_s, seg.turn_deg,
+                   seg.turn_rate_rad_s, seg.radius_m, seg.direction)
 
 
 class ScriptedPlanner:
@@ -294,7 +331,7 @@ def _script(kind: str, m: SegmentMaker, zone_r: float) -> _Script:
         pre = r.uniform(25.0, 40.0)
         segs = [m.level(pre, speed), m.turn(speed, r.uniform(150.0, 170.0)),
                 m.level(r.uniform(20.0, 30.0), speed)]
-        return _Script(segs, 1, 0.0, "return", r.uniform(6.0, 14.0), r.uniform(-0.3, 0.3))
+        return _Script(segs, 1, 0.0, "return", r.uniform(6.0, 12.0), r.uniform(-0.3, 0.3))
     raise ConfigError(f"sim: unknown scenario {kind!r}")
 
 
@@ -368,7 +405,12 @@ def _place(script: _Script, track: KinTrack, zone: tuple[float, float, float],
             shift_r = (base_e + hi * de - qe, base_n + hi * dn - qn)
             placed = transform(rotated, 0.0, shift_r)
             shift = shift_r
-            # Combined transform: rotate then shift (rotation about the origin).
+            # The closest approach must be the scripted event itself (not, say, the end of
+            # a departure leg pointing at the zone), and the script must end well away.
+            gaps = np.hypot(placed.e_m - ce, placed.n_m - cn) - zr
+            closest_seg = int(placed.seg_index[int(np.argmin(gaps))])
+            if closest_seg != script.anchor_seg or gaps[-1] < KEEP_OUT_MARGIN_M + 20.0:
+                continue
         start_gap = math.hypot(placed.e_m[0] - ce, placed.n_m[0] - cn) - zr
         if start_gap < 15.0 * max(float(track.groundspeed_m_s[0]), 1.0):
             continue
@@ -415,7 +457,7 @@ def plan_flight(params: VehicleParams, rng: np.random.Generator, split: str,
     e0, n0 = rotate_point(0.0, 0.0, rot)
     placed_start = KinState(0.0, e0 + shift[0], n0 + shift[1], start.u_m, rot, start.speed_m_s)
     wind = _placed_wind(params, rot)
-    keep_out = (ce, cn, zr + KEEP_OUT_MARGIN_M)
+    keep_out = (ce, cn, zr + KEEP_OUT_MARGIN_M + 20.0)
     n_script = len(script.segments)
     best = None
     for attempt in range(6):
@@ -425,7 +467,10 @@ def plan_flight(params: VehicleParams, rng: np.random.Generator, split: str,
                     end_s, wind_en_m_s=wind)
         after = track.seg_index >= n_script
         gap = np.hypot(track.e_m[after] - ce, track.n_m[after] - cn) - zr
-        ok = not after.any() or float(gap.min()) >= KEEP_OUT_MARGIN_M - 5.0
+        # The random part keeps its margin, or at least does not come closer than where
+        # the scripted part left it.
+        ok = not after.any() or float(gap.min()) >= min(KEEP_OUT_MARGIN_M - 5.0,
+                                                        float(gap[0]) - 2.0)
         if ok:
             best = track
             break

@@ -31,6 +31,8 @@ import io
 import math
 import os
 import re
+import sys
+import tempfile
 from typing import Any, Iterator
 
 import numpy as np
@@ -59,6 +61,38 @@ def gps_to_unix(week: np.ndarray, ms: np.ndarray) -> np.ndarray:
     for since, seconds in LEAP_SECONDS:
         leap = np.where(gps - seconds >= since, float(seconds), leap)
     return gps - leap
+
+
+@contextlib.contextmanager
+def quiet_output(sink: io.StringIO):
+    """Collect what DFReader prints — from Python and from its C indexer, which writes to
+    the process's file descriptors 1 and 2 directly — into ``sink`` instead of the
+    terminal. For the replay CLI; nothing else may print meanwhile."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        os.dup2(tmp.fileno(), 1)
+        os.dup2(tmp.fileno(), 2)
+        try:
+            with contextlib.redirect_stdout(sink), contextlib.redirect_stderr(sink):
+                yield
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            for fd in saved:
+                os.close(fd)
+            tmp.seek(0)
+            sink.write(tmp.read().decode("utf-8", "replace"))
+
+
+def damaged_stretches(chatter: str) -> int:
+    """How many damaged stretches DFReader reported skipping (consecutive bad-header
+    offsets are one stretch)."""
+    bad = sorted(int(m) for m in re.findall(r"bad header (?:0x[0-9a-fA-F]+ ?)+at (\d+)", chatter))
+    return sum(1 for i, at in enumerate(bad) if i == 0 or at != bad[i - 1] + 1)
 
 
 def _instance0(fields: dict) -> bool:
@@ -104,7 +138,7 @@ class DataFlashSource:
         rows: dict[str, list[dict]] = {name: [] for name in WANTED}
         chatter = io.StringIO()
         try:
-            with contextlib.redirect_stdout(chatter), contextlib.redirect_stderr(chatter):
+            with quiet_output(chatter):
                 reader = (DFReader.DFReader_text(path, zero_time_base=False) if text
                           else DFReader.DFReader_binary(path, zero_time_base=False))
                 while True:
@@ -117,10 +151,7 @@ class DataFlashSource:
         except Exception as e:  # noqa: BLE001 - DFReader raises many kinds on a bad file
             raise LogFormatError(f"{path}: not a readable DataFlash log "
                                  f"({type(e).__name__}: {e})") from e
-        bad = sorted(int(m) for m in re.findall(r"bad header 0x[0-9a-fA-F]+ at (\d+)",
-                                                chatter.getvalue()))
-        count(report, "bad_record", sum(1 for i, at in enumerate(bad)
-                                        if i == 0 or at != bad[i - 1] + 1))
+        count(report, "bad_record", damaged_stretches(chatter.getvalue()))
         damage = self._text_damage(path) if text else self._binary_damage(path, reader)
         vehicle_id = 1
         for p in rows.pop("PARM"):

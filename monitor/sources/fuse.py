@@ -6,66 +6,21 @@ time order. Out: that vehicle's ``TelemetrySample``s (one per position message),
 ``monitor.convert.TelemetryFuser`` so every source checks fields exactly as the live
 service does, and rejections counted by reason.
 
-Velocity is the one field handled before the fuser: the fuser rejects a whole position
-when its velocity is out of range, but a log's position is worth keeping when only its
-velocity is garbage (``velocity_garbage``: not finite or faster than
-``convert.MAX_SPEED_M_S``) or absent (a ULog/DataFlash source passes ``None``): the
-sample keeps its position with velocity NaN.
+Absent (``None``) or garbage velocity keeps its position with velocity NaN, as live
+(``velocity_absent`` / ``velocity_garbage``, counted by the fuser).
 """
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from typing import Callable, Iterable
 
-from ..convert import MAX_SPEED_M_S, TelemetryFuser
+from ..convert import TelemetryFuser
 from ..errors import TelemetryRejected
-from ..messages import NAN, TelemetrySample
-
-VELOCITY_KEYS = ("vx", "vy", "vz")
-
+from ..messages import TelemetrySample
 
 def count(report: dict[str, int], reason: str, n: int = 1) -> None:
     if n:
         report[reason] = report.get(reason, 0) + n
-
-
-def clean_velocity(name: str, fields: dict, report: dict[str, int]) -> tuple[bool, bool, bool]:
-    """Make absent or garbage velocity fields harmless for the fuser (in place); which of
-    the (north, east, down) components must become NaN afterwards."""
-    if name == "GLOBAL_POSITION_INT":
-        blank = []
-        garbage = False
-        for key in VELOCITY_KEYS:
-            value = fields.get(key)
-            if value is None:
-                blank.append(True)
-                fields[key] = 0
-                continue
-            try:
-                v = float(value) * 0.01
-            except (TypeError, ValueError):
-                v = math.nan
-            if not math.isfinite(v) or abs(v) > MAX_SPEED_M_S:
-                garbage = True
-                blank.append(True)
-                fields[key] = 0
-            else:
-                blank.append(False)
-        if garbage:
-            count(report, "velocity_garbage")
-        return blank[0], blank[1], blank[2]
-    if name == "GPS_RAW_INT":
-        vel = fields.get("vel", 65535)
-        try:
-            v = float(vel)
-        except (TypeError, ValueError):
-            v = math.nan
-        if vel != 65535 and (not math.isfinite(v) or v * 0.01 > MAX_SPEED_M_S):
-            fields["vel"] = 65535
-            count(report, "velocity_garbage")
-    return False, False, False
 
 
 def fuse(vehicle_id: int, messages: Iterable[tuple[float, str, dict]],
@@ -74,20 +29,15 @@ def fuse(vehicle_id: int, messages: Iterable[tuple[float, str, dict]],
     fuser = fuser or TelemetryFuser(vehicle_id)
     out: list[TelemetrySample] = []
     for t_s, name, fields in messages:
-        blank = clean_velocity(name, fields, report)
         try:
             sample = fuser.update(name, fields, t_s)
         except TelemetryRejected as e:
             count(report, e.reason)
             continue
-        if sample is None:
-            continue
-        if any(blank):
-            sample = dataclasses.replace(
-                sample, vn_m_s=NAN if blank[0] else sample.vn_m_s,
-                ve_m_s=NAN if blank[1] else sample.ve_m_s,
-                vd_m_s=NAN if blank[2] else sample.vd_m_s)
-        out.append(sample)
+        if sample is not None:
+            out.append(sample)
+    for reason, n in fuser.counts.items():
+        count(report, reason, n)
     return out
 
 

@@ -268,9 +268,11 @@ class TlogSource:
             mine.append(r)
             timebase.observe((r.system_id, r.name), r.record_t, r.vehicle_t)
         timebase.fit()
+        reboots: dict[int, int] = {}  # per vehicle: the most any of its position clocks saw
         for (system_id, name), pieces in timebase.offsets.items():
             if name in POSITION_MESSAGES:
-                _count(report, "reboot", len(pieces) - 1)
+                reboots[system_id] = max(reboots.get(system_id, 0), len(pieces) - 1)
+        _count(report, "reboot", sum(reboots.values()))
         mav, mav_error = _parser()
         messages: dict[int, list[tuple[float, str, dict]]] = {}
         for r in mine:

@@ -1,0 +1,87 @@
+"""``uavmon bench predictor``: the cost of predicting all horizons for one vehicle update.
+
+In: one simulated vehicle (seeded, ``--rate`` Hz, ``--duration`` s, multicopter or
+fixed-wing) run through the service's preprocessing and classifier (``VehiclePipeline``).
+At every update the predictor under test (``--predictor``, default ``default``) is asked
+for the 20 horizons 0.5 … 10 s on the pipeline's track, and the envelope computes the
+calibrated radii and the circle normals: the same three calls the pipeline makes. Out:
+wall time per update of those calls, mean / median / p99 in µs (``--all``: every
+predictor variant of ``uavmon evaluate prediction``).
+
+A benchmark, not a test: it prints figures and never fails on them (target ≤ 1 ms).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import time
+
+import numpy as np
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--predictor", default="default", help="predictor plugin (default: default)")
+    p.add_argument("--all", action="store_true", help="every variant of `uavmon evaluate prediction`")
+    p.add_argument("--rate", type=float, default=10.0, help="telemetry rate, Hz (default 10)")
+    p.add_argument("--duration", type=float, default=120.0, help="simulated seconds (default 120)")
+    p.add_argument("--type", default="fixed_wing", choices=["multicopter", "fixed_wing"])
+    p.add_argument("--seed", type=int, default=1)
+
+
+def _measure(samples, factory, envelope_name: str, cfg) -> np.ndarray:
+    from monitor.envelope import Envelope
+    from monitor.pipeline import VehiclePipeline
+
+    pipe = VehiclePipeline(samples[0].vehicle_id, cfg)
+    predictor = factory()
+    envelope = Envelope.load(envelope_name, cfg.pipeline.probability)
+    hs = np.asarray(cfg.pipeline.horizons_s, dtype=float)
+    times = []
+    gc.disable()
+    try:
+        for s in samples:
+            res = pipe.process(s)
+            if res is None:
+                continue
+            state = res.state.state
+            t0 = time.perf_counter()
+            path = predictor.predict(pipe.track, state, hs)
+            envelope.radii(path, state, pipe.track)
+            envelope.normals(pipe.track, path)
+            times.append(time.perf_counter() - t0)
+    finally:
+        gc.enable()
+    # The first seconds fill the track (and the Kalman filters start): not steady state.
+    return np.asarray(times[len(times) // 10:]) * 1e6
+
+
+def run(args: argparse.Namespace) -> int:
+    from monitor import config as config_mod
+    from monitor import registry
+    from monitor.convert import samples_from_mavlink
+    from monitor.errors import ConfigError
+    from monitor.evaluate_prediction import VARIANTS
+    from monitor.sim import SimSpec, simulate
+
+    if not 1.0 <= args.rate <= 10.0 or args.duration < 20:
+        raise ConfigError("--rate must be 1..10 Hz and --duration >= 20 s")
+    messages, _ = simulate(SimSpec(vehicles=1, seed=args.seed, duration_s=args.duration, rate_hz=args.rate,
+                                   vehicle_types=(args.type,)))
+    samples = list(samples_from_mavlink(messages))
+    cfg = config_mod.replace(config_mod.load(None), pipeline={"predictor": "constant_velocity"})
+    if args.all:
+        cases = [(v, ep, opts) for v, (ep, opts) in VARIANTS.items()]
+    else:
+        registry.load("uavmon.predictors", args.predictor)  # ConfigError for an unknown name
+        cases = [(args.predictor, args.predictor, {})]
+    print(f"{len(samples)} samples, {args.rate:g} Hz {args.type}, 20 horizons (0.5 … 10 s), "
+          f"predict + envelope radii + normals per update:")
+    print(f"{'predictor':<22}{'updates':>8}{'mean µs':>10}{'median':>9}{'p99':>9}")
+    for name, ep, opts in cases:
+        factory = (lambda ep=ep, opts=opts: registry.create("uavmon.predictors", ep, dict(opts)))
+        probe = factory()
+        env_name = name if name in VARIANTS else getattr(probe, "name", name)
+        us = _measure(samples, factory, env_name, cfg)
+        print(f"{name:<22}{len(us):8d}{us.mean():10.0f}{np.median(us):9.0f}{np.percentile(us, 99):9.0f}")
+    return 0

@@ -1,0 +1,316 @@
+"""Predictors on exact synthetic motions, causality on a real pipeline run, model files."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from monitor import registry
+from monitor.errors import ModelFileError
+from monitor.protocols import PredictedPath, Predictor
+from monitor.track import COLUMNS, Track
+from plugins.adams import AdamsPredictor, adams_integrate
+from plugins.bpnet import DEFAULT_MODEL_PATH, BPNetPredictor, rollout
+from plugins.kalman import (CoordinatedTurnPredictor, IMMPredictor, KalmanCAPredictor,
+                            KalmanCVPredictor, TrackCursor, arc_displacements, cv_transition,
+                            estimate_kinematics, propagate)
+from plugins.state_aware import StateAwarePredictor, fit_circle
+
+HORIZONS = np.arange(0.5, 10.01, 0.5)
+T0 = 1_700_000_000.0
+
+
+def motion(kind: str, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """True position and velocity (ENU) of three exact motions."""
+    if kind == "line":
+        v = np.array([3.0, 4.0, 0.0])
+        return np.outer(t, v) + [10.0, -5.0, 50.0], np.broadcast_to(v, (len(t), 3))
+    if kind == "climb":
+        v = np.array([-2.0, 6.0, 2.5])
+        return np.outer(t, v) + [0.0, 0.0, 30.0], np.broadcast_to(v, (len(t), 3))
+    if kind == "circle":  # radius 50 m, 0.2 rad/s (11.5 deg/s), left turn
+        w, r = 0.2, 50.0
+        a = w * t
+        pos = np.stack([r * np.cos(a), r * np.sin(a), np.full_like(a, 60.0)], axis=1)
+        vel = np.stack([-r * w * np.sin(a), r * w * np.cos(a), np.zeros_like(a)], axis=1)
+        return pos, vel
+    raise ValueError(kind)
+
+
+def make_track(kind: str, seconds: float = 40.0, dt: float = 0.1, reported: bool = True) -> Track:
+    t = np.arange(0.0, seconds + 1e-9, dt)
+    pos, vel = motion(kind, t)
+    track = Track(600)
+    for i in range(len(t)):
+        row = np.full(len(COLUMNS), np.nan)
+        row[0], row[1:4], row[-1] = T0 + t[i], pos[i], 0.0
+        if reported:
+            row[4:7] = vel[i]
+        track.append(row)
+    return track
+
+
+def truth_after(kind: str, track: Track, hs: np.ndarray) -> np.ndarray:
+    return motion(kind, track.t[-1] - T0 + hs)[0]
+
+
+STATELESS = {
+    "constant_velocity": lambda: registry.create("uavmon.predictors", "constant_velocity"),
+    "kf_cv": KalmanCVPredictor,
+    "kf_ca": KalmanCAPredictor,
+    "coordinated_turn": CoordinatedTurnPredictor,
+    "adams": AdamsPredictor,
+    "adams_nostate": lambda: AdamsPredictor(state_aware=False),
+    "state_aware": StateAwarePredictor,
+    "state_aware_nostate": lambda: StateAwarePredictor(state_aware=False),
+}
+STATE_OF = {"line": "level", "climb": "climb", "circle": "circle"}
+
+
+@pytest.mark.parametrize("name", list(STATELESS))
+@pytest.mark.parametrize("kind", ["line", "climb"])
+@pytest.mark.parametrize("reported", [True, False], ids=["reported_v", "positions_only"])
+def test_straight_motions_are_predicted_exactly(name, kind, reported):
+    track = make_track(kind, reported=reported)
+    path = STATELESS[name]().predict(track, STATE_OF[kind], HORIZONS)
+    truth = truth_after(kind, track, HORIZONS)
+    if name.startswith("state_aware") and kind == "climb":
+        # The state-aware weights expect a climb to end (learnt): exact horizontally, and
+        # vertically between levelling off now and climbing on for ever.
+        assert np.abs(path.centres_enu_m[:, :2] - truth[:, :2]).max() < 0.05
+        u0 = track.pos[-1, 2]
+        assert np.all(path.centres_enu_m[:, 2] >= u0 - 0.05) and np.all(path.centres_enu_m[:, 2] <= truth[:, 2] + 0.05)
+        return
+    err = np.linalg.norm(path.centres_enu_m - truth, axis=1)
+    assert err.max() < 0.05, err
+
+
+def test_imm_on_a_straight_line_stays_close():
+    """The IMM mixes turn models in at their mode probability: close, not exact."""
+    track = make_track("line")
+    path = IMMPredictor().predict(track, "level", HORIZONS)
+    err = np.linalg.norm(path.centres_enu_m - truth_after("line", track, HORIZONS), axis=1)
+    assert err[HORIZONS <= 5].max() < 1.5 and err.max() < 6.0
+
+
+@pytest.mark.parametrize("name,tolerance_5s,tolerance_10s", [
+    ("coordinated_turn", 3.0, 15.0),  # a position quadratic underestimates the rate
+    ("state_aware", 0.5, 1.0),      # orbit fitted to the turning episode
+    ("adams", 25.0, 100.0),         # the paper's quadratic field: a local model only
+    ("constant_velocity", 30.0, 100.0),
+])
+def test_a_perfect_circle(name, tolerance_5s, tolerance_10s):
+    track = make_track("circle")
+    predictor = STATELESS[name]()
+    path = predictor.predict(track, "circle", HORIZONS)
+    err = np.linalg.norm(path.centres_enu_m - truth_after("circle", track, HORIZONS), axis=1)
+    assert err[HORIZONS == 5.0][0] < tolerance_5s and err[-1] < tolerance_10s, err[[1, 9, 19]]
+
+
+def test_state_aware_beats_constant_velocity_on_the_circle_and_adams_state_helps():
+    track = make_track("circle")
+    truth = truth_after("circle", track, HORIZONS)
+
+    def err(p):
+        return np.linalg.norm(p.predict(track, "circle", HORIZONS).centres_enu_m - truth, axis=1)[9]
+
+    assert err(StateAwarePredictor()) < 0.1 * err(STATELESS["constant_velocity"]())
+    assert err(AdamsPredictor()) <= err(AdamsPredictor(state_aware=False)) + 1e-9
+
+
+@pytest.mark.parametrize("name", ["kf_cv", "kf_ca", "imm", "coordinated_turn", "state_aware", "adams"])
+def test_every_predictor_returns_the_contract_shapes(name):
+    p = registry.create("uavmon.predictors", {"state_aware": "default"}.get(name, name))
+    assert isinstance(p, Predictor)
+    hs = np.array([1.0, 3.0, 5.0])
+    path = p.predict(make_track("line", 5.0), "level", hs)
+    assert isinstance(path, PredictedPath)
+    assert path.centres_enu_m.shape == (3, 3) and path.sigma_m.shape == (3,)
+    assert np.all(np.isfinite(path.centres_enu_m)) and np.all(path.sigma_m > 0)
+
+
+@pytest.mark.parametrize("rows", [1, 2, 4])
+def test_predictors_survive_a_nearly_empty_track(rows):
+    track = Track(10)
+    for i in range(rows):
+        row = np.full(len(COLUMNS), np.nan)
+        row[0], row[1:4], row[-1] = T0 + 0.1 * i, [1.0, 2.0, 3.0], 0.0
+        track.append(row)
+    for factory in list(STATELESS.values()) + [IMMPredictor]:
+        path = factory().predict(track, "level", HORIZONS)
+        assert np.all(np.isfinite(path.centres_enu_m)) and np.all(np.isfinite(path.sigma_m))
+
+
+def test_kalman_filters_restart_after_a_track_reset():
+    p = KalmanCVPredictor()
+    track = make_track("line", 10.0)
+    p.predict(track, "level", HORIZONS)
+    track.reset()
+    for i in range(30):  # the vehicle reappears far away, earlier clock (a new replay)
+        row = np.full(len(COLUMNS), np.nan)
+        row[0], row[1:4], row[-1] = T0 - 100 + 0.1 * i, [500.0 + i, 0.0, 10.0], 0.0
+        track.append(row)
+    path = p.predict(track, "level", HORIZONS)
+    assert np.linalg.norm(path.centres_enu_m[0] - [529.0 + 5.0, 0.0, 10.0]) < 2.0
+
+
+def test_track_cursor_reads_only_new_rows_and_detects_resets_and_gaps():
+    cur = TrackCursor(max_gap_s=2.0)
+    track = make_track("line", 1.0)
+    rows, restart = cur.new_rows(track)
+    assert restart and len(rows) == len(track)
+    rows, restart = cur.new_rows(track)
+    assert not restart and len(rows) == 0
+    row = track.data[-1].copy()
+    row[0] += 0.1
+    track.append(row)
+    rows, restart = cur.new_rows(track)
+    assert not restart and len(rows) == 1
+    row = row.copy()
+    row[0] += 5.0  # a gap
+    track.append(row)
+    rows, restart = cur.new_rows(track)
+    assert restart and len(rows) == 1
+
+
+def test_kalman_pure_functions_match_the_filter_step():
+    x, p = np.arange(6.0), np.eye(6)
+    f = cv_transition(0.5)
+    x2, p2 = propagate(x, p, f, np.zeros((6, 6)))
+    assert np.allclose(x2[:3], x[:3] + 0.5 * x[3:])
+    assert np.allclose(p2, f @ f.T)
+
+
+def test_arc_displacement_is_the_chord_of_a_circle():
+    v = np.array([10.0, 0.0])
+    d = arc_displacements(v, 0.5, np.array([math.pi / 0.5]))  # half a revolution, R = 20 m
+    assert np.allclose(d[0], [0.0, 40.0], atol=1e-9)
+    assert np.allclose(arc_displacements(v, 0.0, np.array([2.0]))[0], [20.0, 0.0])
+
+
+def test_kinematics_of_a_steady_turn():
+    k = estimate_kinematics(make_track("circle"), 3.0)
+    assert k.omega == pytest.approx(0.2, abs=1e-3)
+    assert k.speed_h == pytest.approx(10.0, abs=1e-3)
+    assert k.turned > math.radians(300)
+
+
+def test_adams_integrator_is_fourth_order():
+    errs = []
+    for h in (0.1, 0.05):
+        xs = adams_integrate(lambda t, x: (x[0], -x[1], math.cos(t)), (1.0, 1.0, 0.0), h, int(round(2 / h)))
+        errs.append(abs(xs[-1][0] - math.exp(2.0)))
+    assert errs[0] / errs[1] > 8.0  # 2^3 at least; 2^4 asymptotically
+
+
+def test_fit_circle_recovers_centre_and_radius():
+    a = np.linspace(0, 4, 50)
+    pts = np.stack([3 + 20 * np.cos(a), -7 + 20 * np.sin(a)], axis=1)
+    centre, radius, resid = fit_circle(pts)
+    assert np.allclose(centre, [3, -7]) and radius == pytest.approx(20) and resid < 1e-9
+
+
+# ------------------------------------------------------------------------ BP network
+needs_model = pytest.mark.skipif(not DEFAULT_MODEL_PATH.is_file(), reason="no shipped predictors model")
+
+
+@needs_model
+@pytest.mark.parametrize("state_aware", [True, False], ids=["per_state", "all_states"])
+def test_bp_network_goes_roughly_straight_on_a_line(state_aware):
+    track = make_track("line")
+    path = BPNetPredictor(state_aware=state_aware).predict(track, "level", HORIZONS)
+    err = np.linalg.norm(path.centres_enu_m - truth_after("line", track, HORIZONS), axis=1)
+    assert np.all(np.isfinite(err)) and err[HORIZONS == 5.0][0] < 5.0
+
+
+def test_bp_rollout_of_a_zero_network_is_constant_velocity():
+    net = {"x_mean": np.zeros(7), "x_scale": np.ones(7), "x_lo": np.full(7, -1e9), "x_hi": np.full(7, 1e9),
+           "w1": np.zeros((7, 8)), "b1": np.zeros(8), "w2": np.zeros((8, 4)), "b2": np.zeros(4),
+           "y_mean": np.zeros(4), "y_scale": np.ones(4)}
+    k = estimate_kinematics(make_track("line"), 3.0)
+    rel = rollout(net, k, 0.0, 0.5, 4)
+    assert np.allclose(rel[-1], [3.0 * 2, 4.0 * 2, 0.0], atol=1e-6)
+
+
+def _write_predictor_file(tmp_path, case: str):
+    from plugins import bpnet
+
+    src = np.load(DEFAULT_MODEL_PATH, allow_pickle=False)
+    arrays = {k: src[k] for k in src.files}
+    header = json.loads(DEFAULT_MODEL_PATH.with_suffix(".json").read_text())
+    if case == "version":
+        header["version"] = 0
+    elif case == "shape":
+        arrays["bp_level__w1"] = arrays["bp_level__w1"][:, :5]
+    elif case == "missing_array":
+        del arrays["bp_turn__b2"]
+    elif case == "weights_shape":
+        arrays["sa__w_h"] = arrays["sa__w_h"][:, :3]
+    npz = tmp_path / "pred.npz"
+    np.savez(npz, **arrays)
+    (tmp_path / "pred.json").write_text(json.dumps(header))
+    if case == "truncated":
+        npz.write_bytes(npz.read_bytes()[:500])
+    elif case == "missing":
+        npz.unlink()
+    bpnet._CACHE.clear()
+    return str(npz)
+
+
+@needs_model
+@pytest.mark.parametrize("case", ["version", "shape", "missing_array", "truncated", "missing"])
+def test_bad_predictor_model_files_are_refused(tmp_path, case):
+    path = _write_predictor_file(tmp_path, case)
+    with pytest.raises(ModelFileError) as err:
+        BPNetPredictor(model=path)
+    assert "pred." in str(err.value) and "\n" not in str(err.value)
+
+
+@needs_model
+def test_state_aware_refuses_weights_of_the_wrong_shape(tmp_path):
+    path = _write_predictor_file(tmp_path, "weights_shape")
+    with pytest.raises(ModelFileError):
+        StateAwarePredictor(model=path)
+
+
+# ---------------------------------------------------------------------- causality
+def _replay(samples, names, cfg):
+    from monitor.envelope import Envelope
+    from monitor.pipeline import VehiclePipeline
+
+    pipe = VehiclePipeline(samples[0].vehicle_id, cfg)
+    preds = {n: registry.create("uavmon.predictors", n) for n in names}
+    envs = {n: Envelope.load(n) for n in names}
+    out = []
+    for s in samples:
+        res = pipe.process(s)
+        if res is None:
+            continue
+        row = [res.path.centres_enu_m.copy(), res.radii_m.copy()]
+        for n in names:
+            path = preds[n].predict(pipe.track, res.state.state, HORIZONS)
+            row += [path.centres_enu_m, envs[n].radii(path, res.state.state, pipe.track)]
+        out.append((res.state.t_s, row))
+    return out
+
+
+def test_predictions_for_the_first_half_do_not_change_when_the_log_is_cut():
+    from monitor import config as config_mod
+    from monitor.convert import samples_from_mavlink
+    from monitor.sim import SimSpec, simulate
+
+    messages, _truth = simulate(SimSpec(vehicles=1, seed=5, duration_s=50.0, rate_hz=5.0,
+                                        vehicle_types=("fixed_wing",)))
+    samples = list(samples_from_mavlink(messages))
+    cfg = config_mod.replace(config_mod.load(None), pipeline={"predictor": "default"})
+    names = ["kf_cv", "kf_ca", "imm", "coordinated_turn", "adams"]
+    full = _replay(samples, names, cfg)
+    half = _replay(samples[: len(samples) // 2], names, cfg)
+    assert len(half) > 50
+    for (t_a, row_a), (t_b, row_b) in zip(half, full):
+        assert t_a == t_b
+        for a, b in zip(row_a, row_b):
+            assert np.array_equal(a, b)
