@@ -45,6 +45,14 @@ polygon is closed) is the same: touching it is reaching it.
 
 Global altitude limits (``GeofenceConfig.min_alt_m`` / ``max_alt_m``, AMSL) are two more
 columns of the scene, named ``"min altitude"`` and ``"max altitude"``.
+
+Cost: an update tests the current position and the H predicted centres against every
+fence. ``Scene.bounded_clearance`` first bounds each fence's clearance from its last
+exact value (a 1-Lipschitz function: cheap (H+1, F) arithmetic, no edges) and runs the
+exact edge computation only for the fences — and the points — that could come within a
+threshold; a vehicle in open air pays for the bound alone. The bound never changes a
+verdict (``tests/test_fence_properties.py`` checks it); ``uavmon bench geofence`` prints
+the figures.
 """
 
 from __future__ import annotations
@@ -636,6 +644,10 @@ class Scene:
         self._anchor_n = np.zeros(self.size)
         self._anchor_qh = np.full(self.size, np.nan)  # NaN: no anchor yet
         self._anchor_qh[self.n_fences:] = -np.inf  # altitude limits: the whole plane
+        # And the points and clearance bounds of the last call (a bound at any point
+        # bounds the clearance at any other point, less their distance).
+        self._prev_p: np.ndarray | None = None
+        self._prev_lb: np.ndarray | None = None
 
     @property
     def size(self) -> int:
@@ -665,10 +677,15 @@ class Scene:
 
         Broad phase: from each column's anchor, ``|qh(p) - qh(anchor)| <= |p - anchor|``
         horizontally, and ``sd`` is non-decreasing in ``qh`` and ``qv``, so
-        ``sign · sd(qh(anchor) − sign·δ, qv)`` bounds the clearance from below. A column
+        ``sign · sd(qh(anchor) − sign·δ, qv)`` bounds the clearance from below; so does the
+        last call's bound at the same row less the distance its point moved (the
+        clearance is 1-Lipschitz); the larger of the two is kept. A column
         whose bound exceeds the threshold at every point keeps that bound (it cannot
         change a verdict); the others, and those where ``force`` (bool, (F,)) is true,
-        are computed exactly (narrow phase) and become anchored at the first point.
+        are computed exactly (narrow phase) at the first point, at every point where the
+        bound of one of them is within its threshold and at the point before each such
+        point (so a crossing is always interpolated between exact values); they become
+        anchored at the first point.
         """
         p = np.asarray(points_enu, dtype=float).reshape(-1, 3)
         u = p[:, 2:3]
@@ -678,18 +695,41 @@ class Scene:
         lb = np.hypot(np.maximum(q, 0.0), np.maximum(qv, 0.0))
         lb += np.minimum(np.maximum(q, qv), 0.0)
         lb *= self.sign
-        near = ~(lb > np.asarray(thresholds_m, dtype=float)[:, None]).all(axis=0)  # NaN anchor: near
+        if self._prev_p is not None and self._prev_p.shape == p.shape:
+            # The last update's bounds, each moved by how far its point moved (a
+            # turn or a new prediction can move a horizon a lot; fmax keeps the best).
+            w = p - self._prev_p
+            np.fmax(lb, self._prev_lb - np.sqrt((w * w).sum(axis=1))[:, None], out=lb)
+        close = ~(lb > np.asarray(thresholds_m, dtype=float)[:, None])  # NaN: close
+        near = close.any(axis=0)
         if force is not None:
             near |= force
         if not near.any():
+            self._remember(p, lb)
             return lb, False
-        cols = self._all if near.all() else self._columns(near)
-        exact, qh0 = cols.clearance(p)
-        lb[:, cols.cols] = exact
+        # Past half the columns, one pass over all is cheaper than a new subset.
+        cols = self._all if 2 * np.count_nonzero(near) > self.size else self._columns(near)
+        # Points: the first, those some column may be close at, and the point before each
+        # of those (the bracket of an interpolated crossing).
+        need = close[:, cols.cols].any(axis=1)
+        need[:-1] |= need[1:]
+        need[0] = True
+        if need.all():
+            exact, qh0 = cols.clearance(p)
+            lb[:, cols.cols] = exact
+        else:
+            rows = np.flatnonzero(need)
+            exact, qh0 = cols.clearance(p[rows])
+            lb[np.ix_(rows, cols.cols)] = exact
         self._anchor_e[cols.cols] = p[0, 0]
         self._anchor_n[cols.cols] = p[0, 1]
         self._anchor_qh[cols.cols] = qh0
+        self._remember(p, lb)
         return lb, True
+
+    def _remember(self, p: np.ndarray, lb: np.ndarray) -> None:
+        self._prev_p = p.copy()
+        self._prev_lb = lb.copy()  # the caller may fold columns of the one it gets
 
     def _columns(self, near: np.ndarray) -> _Columns:
         key = near.tobytes()

@@ -91,11 +91,11 @@ _LEVEL_ROWS = np.array([[ADVISORY], [WARNING], [BREACH]], dtype=np.int8)
 
 def assess(scene: Scene, position_enu: np.ndarray, horizons_s: np.ndarray | None,
            centres_enu_m: np.ndarray | None, radii_m: np.ndarray | None, margin_m: float,
-           force: np.ndarray | None = None, union: tuple[np.ndarray, int] | None = None) -> Assessment:
+           union: tuple[np.ndarray, int] | None = None) -> Assessment:
     """The levels of one update against every column of ``scene`` (pure, vectorised).
 
-    ``force`` (bool, (F,)) columns are computed exactly even when far (open episodes).
-    ``union`` = (inclusion columns, target column) folds several inclusion fences into one
+    ``clearance_m`` is exact wherever a level is observed or held, a lower bound elsewhere
+    (``Scene.bounded_clearance``). ``union`` = (inclusion columns, target column) folds several inclusion fences into one
     (``max`` of their clearances); the caller then ignores the other columns. A NaN
     centre shows nothing; a NaN radius shows the centre only.
     """
@@ -112,14 +112,13 @@ def assess(scene: Scene, position_enu: np.ndarray, horizons_s: np.ndarray | None
         thresholds[0] = 0.0
         thresholds[1:] = np.fmax(r, 0.0)  # fmax: a NaN radius counts as 0
         thresholds += max(margin_m, 0.0) + _BROAD_SLACK_M
-        cl, any_near = scene.bounded_clearance(pts, thresholds, force)
+        cl, any_near = scene.bounded_clearance(pts, thresholds)
         if not any_near:
             zeros = np.zeros(scene.size, dtype=np.int8)  # every fence beyond reach: nothing to say
             ttb = np.full(scene.size, NAN)
             return _fold(Assessment(zeros, zeros, ttb, cl[0], zeros), cl, union)
     else:
-        cl, _ = scene.bounded_clearance(p0.reshape(1, 3), np.array([max(margin_m, 0.0) + _BROAD_SLACK_M]),
-                                        force)
+        cl, _ = scene.bounded_clearance(p0.reshape(1, 3), np.array([max(margin_m, 0.0) + _BROAD_SLACK_M]))
     if union is not None:
         cols, target = union
         cl[:, target] = cl[:, cols].max(axis=1)
@@ -130,7 +129,10 @@ def assess(scene: Scene, position_enu: np.ndarray, horizons_s: np.ndarray | None
         cp = cl[1:]
         g = cp - r[:, None]
         # fmin ignores NaN: a NaN centre or radius never shows a level by itself.
-        rows = np.stack([np.fmin.reduce(g, axis=0), np.fmin.reduce(cp, axis=0), c0])
+        rows = np.empty((3, len(c0)))
+        np.fmin.reduce(g, axis=0, out=rows[0])
+        np.fmin.reduce(cp, axis=0, out=rows[1])
+        rows[2] = c0
         observed = ((rows <= tol) * _LEVEL_ROWS).max(axis=0)
         held = ((rows <= max(margin_m, tol)) * _LEVEL_ROWS).max(axis=0)
         sel = np.flatnonzero((observed == WARNING) | (observed == ADVISORY))
@@ -230,7 +232,6 @@ class GeofenceMonitor:
         self._union = union
         self._pairs = [_Pair() for _ in cols]
         self._active = np.zeros(len(cols), dtype=bool)
-        self._force = np.zeros(len(layout), dtype=bool)
         self._hist = np.zeros((self._n, len(cols)), dtype=np.int8)
 
     def _prepare(self, frame: LocalFrame) -> None:
@@ -253,7 +254,7 @@ class GeofenceMonitor:
         if path is not None:
             horizons, centres = path.horizons_s, path.centres_enu_m
         a = assess(self._scene, position_enu, horizons, centres, radii_m, self.alert_cfg.clear_margin_m,
-                   self._force, self._union)
+                   self._union)
         if not self._all_cols:
             c = self._cols
             a = Assessment(a.observed[c], a.held[c], a.time_to_breach_s[c], a.clearance_m[c], a.breach_type[c])
@@ -269,6 +270,7 @@ class GeofenceMonitor:
                                     or math.isfinite(self.geofence_cfg.max_alt_m)):
             return []
         a = self.assess(frame, position_enu, path, radii_m)
+        self._position = np.asarray(position_enu, dtype=float).reshape(1, 3)
         self._hist[self._hist_i % self._n] = a.observed
         self._hist_i += 1
         candidates = np.flatnonzero((a.held > 0) | self._active)
@@ -321,9 +323,6 @@ class GeofenceMonitor:
                 continue
             pair.last_emit_t_s = t_s
             self._active[j] = pair.level > NONE
-            self._force[self._cols[j]] = self._active[j]
-            if self._union is not None and self._cols[j] == self._union[1]:
-                self._force[self._union[0]] = self._active[j]
             out.append(self._alert(j, kind, t_s, a, lat, lon, alt))
         return out
 
@@ -332,6 +331,8 @@ class GeofenceMonitor:
         pair = self._pairs[j]
         level = pair.level
         clearance = float(a.clearance_m[j])
+        if not a.held[j]:
+            clearance = self._exact_clearance(j)  # far from it: ``a`` holds a lower bound
         ttb = float(a.time_to_breach_s[j]) if level in (ADVISORY, WARNING) else (0.0 if level == BREACH else NAN)
         if level in (ADVISORY, WARNING) and int(a.observed[j]) != level:
             ttb = NAN  # held by hysteresis only: no fresh crossing time for this level
@@ -346,6 +347,12 @@ class GeofenceMonitor:
             breach_count=self.breach_count, breach_type=btype,
             cleared_t_s=float(t_s) if level == NONE else NAN,
         )
+
+    def _exact_clearance(self, j: int) -> float:
+        c = self._scene.clearance(self._position)[0]
+        if self._union is not None and self._cols[j] == self._union[1]:
+            return float(c[self._union[0]].max())
+        return float(c[self._cols[j]])
 
     def _message(self, j: int, level: int, kind: str, ttb: float, clearance: float, btype: int) -> str:
         who = f"vehicle {self.vehicle_id}"

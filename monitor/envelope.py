@@ -23,15 +23,19 @@ How a radius is made::
   position the track then recorded; a miss widens ``f_h`` by ``exp(gamma·p)``, a hit narrows
   it by ``exp(-gamma·(1 - p))`` (per 0.1 s of flight the prediction stands for, so the
   speed of adaptation does not depend on the update rate), so over a flight the vehicle's
-  own miss rate is driven to ``1 - p`` whatever generator or autopilot produced it. This is what carries the
-  calibration to flights unlike the simulator's, and it widens the envelope by itself when
-  the link rate drops or the vehicle's recent residuals grow.
+  own miss rate is driven to ``1 - p`` whatever generator or autopilot produced it. This
+  is what carries the calibration to flights unlike the simulator's, and it widens the envelope by itself when
+  the link rate drops or the vehicle's recent residuals grow. ``f_h`` never falls below 1
+  (``f_bounds``): the track's own positions carry the GPS bias the vehicle cannot see,
+  so checked against them a prediction looks better than it is against the truth at
+  short horizons; the vehicle's residuals may widen the table's radius, never narrow it.
 
 ``sigma_m`` is read as a radial RMS spread in metres, ``sqrt(E|error|²)`` (the combination
 of formula (17)). Unknown predictor or no table: ``Envelope.calibrated`` is False and ``q_p``
 falls back to ``sqrt(-ln(1 - p))``, the p-quantile of ``|e|/sigma`` for a horizontal
-isotropic Gaussian error (1.73 at 95 %); the online factor still applies. The envelope keeps its per-vehicle online state keyed by the ``Track`` (weakly),
-so one instance may serve one vehicle or many.
+isotropic Gaussian error (1.73 at 95 %); the online factor still applies. The envelope
+keeps its per-vehicle online state keyed by the ``Track`` (weakly), so one instance may
+serve one vehicle or many.
 """
 
 from __future__ import annotations
@@ -251,12 +255,23 @@ class CalibrationTable:
     aci_gamma: float = 0.05
 
     def lookup(self, probability: float, bucket: int, state: str, horizons_s: np.ndarray) -> np.ndarray:
+        """Quantiles (H,) for ``horizons_s`` (interpolated in probability and horizon)."""
+        key = (probability, bucket, state, horizons_s.tobytes())
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
         s = TABLE_STATES.index(state) if state in TABLE_STATES else len(TABLE_STATES) - 1
         b = min(max(bucket, 0), self.quantiles.shape[0] - 1)
         per_h = self.quantiles[b, s]  # (H, P)
         probs = np.asarray(TABLE_PROBABILITIES)
         col = np.array([np.interp(probability, probs, per_h[h]) for h in range(per_h.shape[0])])
-        return np.interp(horizons_s, self.horizons_s, col)
+        out = np.interp(horizons_s, self.horizons_s, col)
+        if len(self._cache) < 1024:
+            self._cache[key] = out
+        return out
+
+    def __post_init__(self) -> None:
+        self._cache: dict = {}
 
 
 def save_calibration(path: str | Path, tables: dict[str, CalibrationTable],
@@ -375,7 +390,7 @@ class _OnlineState:
         self.misses = 0
 
     def matches(self, horizons_s: np.ndarray) -> bool:
-        return len(horizons_s) == len(self.horizons_s) and np.allclose(horizons_s, self.horizons_s)
+        return len(horizons_s) == len(self.horizons_s) and np.array_equal(horizons_s, self.horizons_s)
 
 
 # ----------------------------------------------------------------------------- Envelope
@@ -385,7 +400,7 @@ class Envelope:
     def __init__(self, predictor_name: str, probability: float = 0.95,
                  table: CalibrationTable | None = None, source: str = "",
                  online: bool = True, aci_gamma: float | None = None,
-                 f_bounds: tuple[float, float] = (0.5, 6.0)):
+                 f_bounds: tuple[float, float] = (1.0, 6.0)):
         if not 0.5 <= probability < 1.0:
             raise ValueError(f"probability must be in [0.5, 1), got {probability}")
         self.predictor_name = predictor_name
@@ -477,17 +492,12 @@ class Envelope:
         pos = track.pos
         ok = target >= t[0]
         where = np.stack([np.interp(target, t, pos[:, k]) for k in range(3)], axis=1)
-        err = np.linalg.norm(where - pend.centres[rows, cols], axis=1)
-        miss = (err > pend.radii[rows, cols]).astype(float)
-        weight = pend.weight[rows]
-        miss_rate = 1.0 - self.probability
-        for j in range(len(st.horizons_s)):
-            sel = ok & (cols == j)
-            n = int(sel.sum())
-            if n:
-                st.log_f[j] += self.aci_gamma * float(np.sum(weight[sel] * (miss[sel] - miss_rate)))
-                st.checked += n
-                st.misses += int(miss[sel].sum())
+        diff = where - pend.centres[rows, cols]
+        miss = np.einsum("ij,ij->i", diff, diff) > pend.radii[rows, cols] ** 2
+        contrib = np.where(ok, pend.weight[rows] * (miss - (1.0 - self.probability)), 0.0)
+        st.log_f += self.aci_gamma * np.bincount(cols, weights=contrib, minlength=len(st.log_f))
+        st.checked += int(ok.sum())
+        st.misses += int((miss & ok).sum())
         np.clip(st.log_f, *self.log_f_bounds, out=st.log_f)
         pend.target_t[rows, cols] = np.inf
 

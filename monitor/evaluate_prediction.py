@@ -325,7 +325,8 @@ def summarise(arr: dict[str, Any], hs: np.ndarray, variants: Iterable[str]) -> d
             k = horizon_index(hs, h)
             ok = np.isfinite(d[:, k])
             row[f"fde_{h:g}s"] = float(np.mean(d[ok, k])) if ok.any() else math.nan
-            ade = np.nanmean(d[:, : k + 1], axis=1)
+            part = d[:, : k + 1]
+            ade = np.nansum(part, axis=1) / np.maximum(np.sum(np.isfinite(part), axis=1), 1)
             row[f"ade_{h:g}s"] = float(np.mean(ade[ok])) if ok.any() else math.nan
         full = np.all(np.isfinite(d), axis=1)
         row["mu_m"] = float(np.mean(np.mean(d[full], axis=1))) if full.any() else math.nan

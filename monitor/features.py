@@ -63,12 +63,14 @@ BASELINE_S = 1.0
 MIN_SPEED_M_S = 1.0          # below: course, course rate and curvature are 0 (hover)
 CURVATURE_CAP_1_M = 0.2
 TURN_START_DEG = 6.0
-TURN_START_S = 2.0
+TURN_START_S = 3.0
 TURN_END_DEG = 5.0
-TURN_END_S = 4.0
+TURN_END_S = 5.0
 TURN_END_HOLD_S = 1.5
+#: Baseline of the velocity whose course the episode follows (long: low noise at low speed).
+TURN_BASELINE_S = 4.0
 #: A track restart after a gap shorter than this keeps the turning episode going.
-TURN_BRIDGE_S = 6.0
+TURN_BRIDGE_S = 10.0
 TURNED_CAP_DEG = 400.0
 G_M_S2 = 9.80665
 
@@ -185,14 +187,17 @@ def window_stats(signals: np.ndarray) -> np.ndarray:
     """
     mx = signals.max(axis=0)
     mn = signals.min(axis=0)
-    out = np.stack([signals.mean(axis=0), signals.var(axis=0), mx, mn, mx - mn], axis=1)
-    return out.reshape(-1)
+    mean = signals.mean(axis=0)
+    centred = signals - mean
+    var = np.einsum("ij,ij->j", centred, centred) / len(signals)
+    return np.stack([mean, var, mx, mn, mx - mn], axis=1).reshape(-1)
 
 
 class TurnEpisode:
     """Net course change of the current turning episode (the ``turned_deg`` extension).
 
-    Fed one row at a time with the velocity over 2 s (first differences (3)). An episode
+    Fed one row at a time with the velocity over ``TURN_BASELINE_S`` (first differences
+    (3); a long baseline keeps the course steady at low ground speed). An episode
     starts when the course has changed by more than ``TURN_START_DEG`` over the last
     ``TURN_START_S`` (counted from there), and ends when it has changed by less than
     ``TURN_END_DEG`` over the last ``TURN_END_S`` for ``TURN_END_HOLD_S`` (straight again)
@@ -210,6 +215,8 @@ class TurnEpisode:
         self._course = math.nan
         self._straight_since = math.nan
         self._change_short = 0.0
+        self._rate = 0.0
+        self._last_course_t = math.nan
         self._short: deque[tuple[float, float]] = deque()   # (t, course) of the last TURN_START_S
         self._long: deque[tuple[float, float]] = deque()    # ... of the last TURN_END_S
         self.start_deg = math.nan
@@ -217,11 +224,11 @@ class TurnEpisode:
 
     @property
     def turned_deg(self) -> float:
-        """Net change since the episode began, plus the change the 2 s velocity has not
-        seen yet (it describes the course of 1 s ago: half the last 2 s change)."""
+        """Net change since the episode began, plus the change the velocity over
+        ``TURN_BASELINE_S`` has not seen yet (it describes the course of half that ago)."""
         if self.sign == 0:
             return 0.0
-        lead = max(0.0, self.sign * self._change_short) * 0.5
+        lead = max(0.0, self.sign * self._change_short) * (0.5 * TURN_BASELINE_S / TURN_START_S)
         return min(abs(self._course - self.start_deg) + lead, TURNED_CAP_DEG)
 
     def update(self, t: float, ve: float, vn: float) -> float:
@@ -231,21 +238,33 @@ class TurnEpisode:
             if math.isnan(self._last_raw):
                 self._course = raw
             else:
-                self._course += _wrap_deg(raw - self._last_raw)
+                # Across a gap, unwrap about the change the last course rate predicts.
+                gap = t - self._last_course_t
+                expect = self._rate * gap if gap > 1.0 else 0.0
+                self._course += expect + _wrap_deg(raw - self._last_raw - expect)
             self._last_raw = raw
+            self._last_course_t = t
         if math.isnan(self._course):
             return 0.0
         for q, horizon in ((self._short, TURN_START_S), (self._long, TURN_END_S)):
             q.append((t, self._course))
             while q[0][0] < t - horizon - 1e-9:
                 q.popleft()
-        change_short = self._change_short = self._course - self._short[0][1]
+        # A window judges only once it spans (nearly) its length, e.g. not right after a gap.
+        short_full = t - self._short[0][0] >= 0.8 * TURN_START_S
+        long_full = t - self._long[0][0] >= 0.8 * TURN_END_S
+        change_short = self._course - self._short[0][1]
+        self._change_short = change_short if short_full else 0.0
+        if short_full:
+            self._rate = change_short / max(t - self._short[0][0], 1e-6)
         change_long = self._course - self._long[0][1]
         if self.sign == 0:
-            if abs(change_short) > TURN_START_DEG:
+            if short_full and abs(change_short) > TURN_START_DEG:
                 self.sign = 1 if change_short > 0 else -1
                 self.start_deg = self._short[0][1]
                 self._straight_since = math.nan
+        elif not long_full:
+            self._straight_since = math.nan
         elif change_long * self.sign < -2.0 * TURN_END_DEG:
             self.sign, self.start_deg = 0, math.nan          # reversed
         elif abs(change_long) < TURN_END_DEG:
@@ -256,6 +275,10 @@ class TurnEpisode:
         else:
             self._straight_since = math.nan
         return self.turned_deg
+
+
+#: Rows of the signal ring (a 4 s window at up to 20 Hz, moved to the front when full).
+_RING_ROWS = 512
 
 
 class FeatureExtractor:
@@ -272,23 +295,24 @@ class FeatureExtractor:
 
     def reset(self) -> None:
         self._last_t = math.nan
-        self._times: deque[float] = deque()
-        self._rows: deque[list[float]] = deque()
-        self._pos: deque[tuple[float, float, float]] = deque()
+        # Ring of per-row values [t, e, n, u, 12 row signals], kept contiguous: rows are
+        # written at ``_end`` and the block is moved to the front when the buffer is full.
+        self._buf = np.empty((_RING_ROWS, 4 + len(ROW_SIGNALS)))
+        self._begin = 0
+        self._end = 0
         self._turn = TurnEpisode()
         self._att_est = None      # formula (4) state
-        self._att_seen = False
+        self._att_hist: deque[np.ndarray] = deque(maxlen=64)
+        self._att_missing = False
 
     def _attitude(self, row: np.ndarray, step_s: float) -> np.ndarray:
-        """Row with attitude filled by formula (4) (gyro integration) when missing."""
-        att = row[COL["roll_rad"]:COL["yaw_rad"] + 1]
-        if np.all(np.isfinite(att)):
-            self._att_est = att.copy()
-            return row
+        """Row with its missing attitude filled by formula (4), integrating the gyro from
+        the last known attitude (zero when none was ever seen)."""
         row = row.copy()
         gyro = row[COL["gyro_x_rad_s"]:COL["gyro_z_rad_s"] + 1]
         if self._att_est is None:
             self._att_est = np.zeros(3)
+        self._att_est = np.asarray(self._att_est, dtype=float)
         if np.all(np.isfinite(gyro)):
             self._att_est = integrate_gyro(self._att_est, gyro[None, :], step_s)[0]
         row[COL["roll_rad"]:COL["yaw_rad"] + 1] = self._att_est
@@ -316,34 +340,53 @@ class FeatureExtractor:
         if n < 2:
             self._last_t = float(t[-1])
             return None
-        step = float(t[-1] - t[-2])
+        step = round(float(t[-1] - t[-2]), 6)  # grid steps are exact; UNIX floats are not
         lag = baseline_steps(step)
-        for k in range(max(start, 2 * lag), n):
-            cur = self._attitude(data[k], step)
+        turn_lag = max(1, int(round(TURN_BASELINE_S / step)))
+        att0, att1 = COL["roll_rad"], COL["yaw_rad"] + 1
+        for k in range(start, n):
+            cur = data[k]
+            r, p, y = cur[att0], cur[att0 + 1], cur[att0 + 2]
+            if not (math.isfinite(r) and math.isfinite(p) and math.isfinite(y)):
+                cur = self._attitude(cur, step)
+                self._att_missing = True
+            else:
+                self._att_est = (r, p, y)
+            self._att_hist.append(cur[att0:att1])
+            if k < 2 * lag:
+                continue
             mid = data[k - lag]
-            if not np.all(np.isfinite(mid[COL["roll_rad"]:COL["yaw_rad"] + 1])):
+            if self._att_missing and not np.all(np.isfinite(mid[att0:att1])) \
+                    and len(self._att_hist) > lag:
                 mid = mid.copy()
-                mid[COL["roll_rad"]:COL["yaw_rad"] + 1] = cur[COL["roll_rad"]:COL["yaw_rad"] + 1]
-            sig = row_signal(cur, mid, data[k - 2 * lag], step, lag)
-            self._times.append(float(t[k]))
-            self._rows.append(sig)
-            self._pos.append((float(cur[1]), float(cur[2]), float(cur[3])))
+                mid[att0:att1] = self._att_hist[-1 - lag]
             old = data[k - 2 * lag]
-            T2 = 2 * lag * step
-            self._turn.update(float(t[k]), (cur[1] - old[1]) / T2, (cur[2] - old[2]) / T2)
+            sig = row_signal(cur, mid, old, step, lag)
+            back = min(k, turn_lag)
+            if self._end == _RING_ROWS:
+                keep = self._end - self._begin
+                self._buf[:keep] = self._buf[self._begin:self._end]
+                self._begin, self._end = 0, keep
+            rec = self._buf[self._end]
+            rec[0], rec[1], rec[2], rec[3] = t[k], cur[1], cur[2], cur[3]
+            rec[4:] = sig
+            self._end += 1
+            far = data[k - back]
+            Tb = back * step
+            self._turn.update(float(t[k]), (cur[1] - far[1]) / Tb, (cur[2] - far[2]) / Tb)
         self._last_t = float(t[-1])
         horizon = self._last_t - self.window_s + 1e-6
-        while self._times and self._times[0] < horizon:
-            self._times.popleft()
-            self._rows.popleft()
-            self._pos.popleft()
-        if not self._times or self._times[-1] - self._times[0] < self.min_window_s - 1e-6:
+        times = self._buf[self._begin:self._end, 0]
+        self._begin += int(np.searchsorted(times, horizon, side="left"))
+        if self._end - self._begin < 2 or \
+                self._buf[self._end - 1, 0] - self._buf[self._begin, 0] < self.min_window_s - 1e-6:
             return None
         return self._vector()
 
     def _vector(self) -> np.ndarray:
-        rows = np.asarray(self._rows)
-        pos = np.asarray(self._pos)
+        block = self._buf[self._begin:self._end]
+        rows = block[:, 4:]
+        pos = block[:, 1:4]
         hint = pos[-1] - pos[-2] if len(pos) > 1 else None
         sig = np.concatenate([position_signals(pos, hint), rows], axis=1)
         return np.concatenate([window_stats(sig), [self._turn.turned_deg]])

@@ -15,7 +15,10 @@ The three steps of §II-B, each a pure function below, chained by ``StreamingPre
    window of *accepted* residuals only, so a glitch cannot widen its own interval, and
    every later sample of a glitch is compared with the last accepted one propagated to its
    time: a GPS jump lasting 0.2–2 s is rejected for its whole duration. A rejection streak
-   longer than ``reacquire_s`` means the position really moved: the window restarts there.
+   longer than ``reacquire_s`` means the position really moved: the window restarts there;
+   for ``SHADOW_KEEP_S`` afterwards the abandoned track is dead-reckoned by the velocity,
+   and a sample back on it restarts there at once (overlapping glitches that outlasted
+   ``reacquire_s``).
    A position outlier refuses the whole sample (``TelemetryRejected("gps_jump")``); a
    pressure or attitude outlier only blanks that channel, which is then repaired.
 2. **Repair by Newton interpolation** (``newton_divided_differences``, ``newton_eval``): a
@@ -71,6 +74,8 @@ from .track import COLUMNS, Track
 RATE_WINDOW = 15
 #: Accepted residuals in the 3σ window.
 SIGMA_WINDOW = 50
+#: Seconds the baseline abandoned by a re-acquisition is dead-reckoned and may be returned to.
+SHADOW_KEEP_S = 6.0
 #: Residuals needed before the window's σ is trusted (before: the floors alone).
 SIGMA_MIN_COUNT = 8
 
@@ -317,6 +322,7 @@ class StreamingPreprocessor:
         self._clock_offset = math.nan
         self._last_boot = math.nan
         self._frame: LocalFrame | None = None
+        self._shadow: list | None = None   # baseline abandoned by the last re-acquisition
         self._scale = (1.0, 1.0)
         self._nominal = math.nan
         self._restart_state()
@@ -334,6 +340,7 @@ class StreamingPreprocessor:
         self._streak_start = math.nan
         self._pos_window = _Window(3)
         self._press_window = _Window(1)
+        self._press_rejected: tuple[float, float, float] | None = None
         self._att_window = _Window(3)
         self._vel_trusted = True     # until the positions disagree with the velocity
         self._vel_mismatch = math.nan
@@ -466,21 +473,29 @@ class StreamingPreprocessor:
 
     def _gate_channels(self, raw: np.ndarray, t: float) -> None:
         """Blank a pressure or attitude value outside its 3σ interval (then repaired)."""
-        dt = t - self._times[-1]
-        prev = self._last_valid(_GROUPS["press"])
-        if math.isfinite(raw[9]) and prev is not None:
+        j = self._last_valid(_GROUPS["press"])
+        if math.isfinite(raw[9]) and j is not None:
+            prev, dt = self._raw[j], t - self._times[j]
             dz = _baro_altitude(float(raw[9])) - _baro_altitude(float(prev[9]))
             vu = raw[5] if math.isfinite(raw[5]) and self._vel_trusted else self._ab_vel[2]
             r = np.array([dz - vu * dt])
             low, high = self._press_window.bounds(self.sigma_k, np.array([2.0]))
             slack = self.accel_slack_m_s2 * dt * dt
             if r[0] < low[0] - slack or r[0] > high[0] + slack:
-                raw[9] = math.nan
-                self._count("pressure_outlier")
+                if self._press_consistent(raw, t, low, high):
+                    # Two outliers in a row that agree with each other: the reference was
+                    # the odd one (e.g. a pressure held over from before a dropout).
+                    self._press_rejected = None
+                else:
+                    self._press_rejected = (t, float(raw[9]), float(vu))
+                    raw[9] = math.nan
+                    self._count("pressure_outlier")
             else:
+                self._press_rejected = None
                 self._press_window.append(r)
-        prev = self._last_valid(_GROUPS["att"])
-        if np.all(np.isfinite(raw[6:9])) and prev is not None:
+        j = self._last_valid(_GROUPS["att"])
+        if np.all(np.isfinite(raw[6:9])) and j is not None:
+            prev, dt = self._raw[j], t - self._times[j]
             r = np.array(wrap_pi(raw[6:9] - prev[6:9]), dtype=float)
             floor = np.full(3, 0.3 + 1.5 * dt)
             low, high = self._att_window.bounds(self.sigma_k, floor)
@@ -490,11 +505,45 @@ class StreamingPreprocessor:
             else:
                 self._att_window.append(r)
 
-    def _last_valid(self, group: tuple[int, int]) -> np.ndarray | None:
+    # -- re-acquisition shadow -------------------------------------------------------------
+    def _shadow_from_baseline(self, t: float):
+        """The abandoned baseline dead-reckoned to ``t``: (t, position, velocity)."""
+        v = self._raw[-1][3:6] if (self._vel_trusted and np.all(np.isfinite(self._raw[-1][3:6]))) \
+            else self._ab_vel
+        v = np.asarray(v, dtype=float)
+        return [t, self._raw[-1][0:3] + v * (t - self._times[-1]), v.copy(), t]
+
+    def _advance_shadow(self, raw: np.ndarray, t: float) -> None:
+        if self._shadow is None:
+            return
+        t0, pos, v, since = self._shadow
+        if t - since > SHADOW_KEEP_S:
+            self._shadow = None
+            return
+        v1 = raw[3:6] if (self._vel_trusted and np.all(np.isfinite(raw[3:6]))) else v
+        self._shadow = [t, pos + 0.5 * (v + v1) * (t - t0), np.asarray(v1, float).copy(), since]
+
+    def _shadow_fits(self, raw: np.ndarray) -> bool:
+        if self._shadow is None:
+            return False
+        d = raw[0:3] - self._shadow[1]
+        return bool(abs(d[0]) < self.position_floor_m and abs(d[1]) < self.position_floor_m
+                    and abs(d[2]) < self.altitude_floor_m)
+
+    def _press_consistent(self, raw: np.ndarray, t: float, low, high) -> bool:
+        if self._press_rejected is None:
+            return False
+        t0, p0, vu0 = self._press_rejected
+        dt = t - t0
+        r = _baro_altitude(float(raw[9])) - _baro_altitude(p0) - vu0 * dt
+        return bool(low[0] - self.accel_slack_m_s2 * dt * dt <= r <= high[0] + self.accel_slack_m_s2 * dt * dt)
+
+    def _last_valid(self, group: tuple[int, int]) -> int | None:
+        """Index of the newest of the last 8 accepted samples whose ``group`` is finite."""
         a, b = group
-        for raw in reversed(self._raw[-8:]):
-            if np.all(np.isfinite(raw[a:b])):
-                return raw
+        for j in range(len(self._raw) - 1, max(-1, len(self._raw) - 9), -1):
+            if np.all(np.isfinite(self._raw[j][a:b])):
+                return j
         return None
 
     # -- velocity trust / α-β tracker ------------------------------------------------------
@@ -543,10 +592,18 @@ class StreamingPreprocessor:
             raw = self._raw_vector(sample, frame)
         elif self._times:
             ok, resid = self._gate_position(raw, t)
+            self._advance_shadow(raw, t)
             if not ok:
                 if not math.isfinite(self._streak_start):
                     self._streak_start = t
-                if t - self._last_accept_t > self.reacquire_s:
+                if self._shadow_fits(raw):
+                    # The last re-acquisition had locked onto a long glitch: the position
+                    # is back on the track dead-reckoned from before it.
+                    self._shadow = None
+                    self._restart(track, "reacquired")
+                    raw = self._raw_vector(sample, frame)
+                elif t - self._last_accept_t > self.reacquire_s:
+                    self._shadow = self._shadow_from_baseline(t)
                     self._restart(track, "reacquired")
                     raw = self._raw_vector(sample, frame)
                 else:

@@ -275,13 +275,14 @@ def sa_dataset(logs: list[FlightLog], windows: Iterable[float], stride_s: float 
                remaining: dict[str, np.ndarray] | None = None):
     """Candidates per window choice, the truth and the states at every fitting point."""
     from plugins.kalman import estimate_kinematics
-    from plugins.state_aware import WEIGHT_HORIZONS_S, candidates
+    from plugins.state_aware import WEIGHT_HORIZONS_S, candidates, effective_omega, turning_phase
 
     hs = np.asarray(WEIGHT_HORIZONS_S)
     windows = tuple(windows)
     cand_h = {w: [] for w in windows}
     cand_v = {w: [] for w in windows}
     resid = {w: [] for w in windows}
+    phase = {w: [] for w in windows}
     truth, rec, tru, vtype = [], [], [], []
     for log in logs:
         for end in log.points(stride_s):
@@ -291,92 +292,157 @@ def sa_dataset(logs: list[FlightLog], windows: Iterable[float], stride_s: float 
             if not np.all(np.isfinite(tp)):
                 continue
             for w in windows:
-                k = estimate_kinematics(view, w)
+                k = estimate_kinematics(view, w, with_rates=False)
                 h, v = candidates(view, k, hs, fade_s, orbit_min_turn_deg, str(log.state[end - 1]), remaining)
                 cand_h[w].append(h.astype(np.float32))
                 cand_v[w].append(v.astype(np.float32))
                 resid[w].append(k.resid)
+                phase[w].append(turning_phase(effective_omega(k)))
             truth.append(tp)
             rec.append(str(log.state[end - 1]))
             tru.append(str(log.truth.state[log.truth.index(t)]))
             vtype.append(log.vehicle_type)
     return ({w: np.asarray(cand_h[w]) for w in windows}, {w: np.asarray(cand_v[w]) for w in windows},
             {w: np.asarray(resid[w]) for w in windows}, np.asarray(truth), np.asarray(rec), np.asarray(tru),
-            np.asarray(vtype))
+            np.asarray(vtype), {w: np.asarray(phase[w]) for w in windows})
 
 
 def fit_simplex_weights(cands: np.ndarray, target: np.ndarray, prior: np.ndarray,
-                        ridge: float = 0.05) -> np.ndarray:
-    """Weights w (M,) summing to one minimising ``Σ|Σ_m w_m c_m − y|² + ridge·n·|w − prior|²``.
+                        ridge: float = 0.05, irls_iterations: int = 6, delta_m: float = 0.5) -> np.ndarray:
+    """Weights w (M,) summing to one that minimise the mean distance ``Σ|Σ_m w_m c_m − y|``
+    (plus a ridge ``ridge·n·|w − prior|²`` scaled to the data).
 
-    ``cands`` (M, N, D), ``target`` (N, D). Solved in closed form with a Lagrange
-    multiplier; weights are then clipped to [-0.5, 1.5] and renormalised (keeps them a
-    sensible blend rather than an extrapolation)."""
-    m, n, _ = cands.shape
-    a = cands.reshape(m, -1)  # (M, N·D)
-    y = target.reshape(-1)
-    scale = max(float(np.mean(np.sum((a - y) ** 2, axis=1))) / n, 1e-6)
-    g = a @ a.T + ridge * n * scale * np.eye(m)
-    b = a @ y + ridge * n * scale * prior
-    kkt = np.zeros((m + 1, m + 1))
-    kkt[:m, :m] = 2 * g
-    kkt[:m, m] = 1.0
-    kkt[m, :m] = 1.0
-    rhs = np.concatenate([2 * b, [1.0]])
-    sol = np.linalg.lstsq(kkt, rhs, rcond=None)[0][:m]
+    ``cands`` (M, N, D), ``target`` (N, D). The mean distance (the metric of formula (26))
+    is minimised by iteratively reweighted least squares (weights ``1/max(d, delta_m)``),
+    each step solved in closed form with a Lagrange multiplier for the sum; a squared
+    error would let a few large misses (manoeuvres starting) decide the weights of
+    every ordinary update. The weights are then clipped to [-0.5, 1.5] and renormalised,
+    a blend rather than an extrapolation."""
+    m, n, dim = cands.shape
+    u = np.ones(n)
+    sol = np.asarray(prior, dtype=float)
+    for _ in range(irls_iterations):
+        sw = np.sqrt(u)[None, :, None]
+        a = (cands * sw).reshape(m, -1)
+        y = (target[None] * sw).reshape(-1)
+        scale = max(float(np.mean(np.sum((a - y) ** 2, axis=1))) / max(float(u.sum()), 1e-9), 1e-6)
+        lam = ridge * float(u.sum()) * scale
+        g = a @ a.T + lam * np.eye(m)
+        b = a @ y + lam * prior
+        kkt = np.zeros((m + 1, m + 1))
+        kkt[:m, :m] = 2 * g
+        kkt[:m, m] = 1.0
+        kkt[m, :m] = 1.0
+        sol = np.linalg.lstsq(kkt, np.concatenate([2 * b, [1.0]]), rcond=None)[0][:m]
+        resid = np.einsum("mnd,m->nd", cands, sol) - target
+        u = 1.0 / np.maximum(np.sqrt(np.sum(resid * resid, axis=1)), delta_m)
     sol = np.clip(sol, -0.5, 1.5)
     return sol / sol.sum()
 
 
 def fit_state_aware(data, prior_h: np.ndarray, prior_v: np.ndarray, min_points: int = 60,
                     by: str = "rec") -> dict[str, Any]:
-    """Per state: the best window and the weights per horizon, and the RMS error left."""
+    """Per state: the best kinematics window, then per turning phase (straight / turning)
+    and horizon the candidate weights; and the RMS error left per cell.
+
+    Weight arrays are (states + any, 2 phases, H, M); a cell with fewer than
+    ``min_points`` points keeps its prior."""
     from plugins.state_aware import H_MODELS, V_MODELS, WEIGHT_HORIZONS_S, WEIGHT_KEYS
 
-    cand_h, cand_v, resid, truth, rec, tru, _vt = data
+    cand_h, cand_v, resid, truth, rec, tru, _vt, phase = data
     windows = sorted(cand_h)
     states = rec if by == "rec" else tru
     n_h = len(WEIGHT_HORIZONS_S)
     w_h = np.array(prior_h, dtype=float)
     w_v = np.array(prior_v, dtype=float)
-    rms = np.zeros((len(WEIGHT_KEYS), n_h))
+    rms = np.tile((1.0 + 0.5 * np.asarray(WEIGHT_HORIZONS_S))[None, None, :], (len(WEIGHT_KEYS), 2, 1))
     chosen: dict[str, float] = {}
     report: dict[str, Any] = {}
+
+    def fit_cell(sel: np.ndarray, w: float, si: int, ph: int):
+        ch = cand_h[w][sel].astype(float)  # (n, M, H, 2)
+        cv = cand_v[w][sel].astype(float)  # (n, M, H)
+        y = truth[sel]
+        wh = np.zeros((n_h, len(H_MODELS)))
+        wv = np.zeros((n_h, len(V_MODELS)))
+        err = np.zeros(n_h)
+        sq = np.zeros(n_h)
+        for hi in range(n_h):
+            wh[hi] = fit_simplex_weights(np.transpose(ch[:, :, hi, :], (1, 0, 2)), y[:, hi, :2], prior_h[si, ph, hi])
+            wv[hi] = fit_simplex_weights(np.transpose(cv[:, :, hi], (1, 0))[:, :, None], y[:, hi, 2:3],
+                                         prior_v[si, ph, hi])
+            p_h = np.einsum("nmj,m->nj", ch[:, :, hi, :], wh[hi])
+            p_v = cv[:, :, hi] @ wv[hi]
+            d2 = np.sum((p_h - y[:, hi, :2]) ** 2, axis=1) + (p_v - y[:, hi, 2]) ** 2
+            err[hi] = np.mean(np.sqrt(d2))
+            sq[hi] = np.sqrt(np.mean(d2))
+        return wh, wv, err, sq
+
     for si, key in enumerate(WEIGHT_KEYS):
-        sel = np.ones(len(states), bool) if key == "any" else states == key
-        if sel.sum() < min_points:
+        in_state = np.ones(len(states), bool) if key == "any" else states == key
+        if in_state.sum() < min_points:
             chosen[key] = 2.5
-            rms[si] = np.sqrt(np.mean(np.sum((np.einsum("nmhj,hm->nhj", cand_h[windows[0]], w_h[si])
-                                              - truth[:, :, :2]) ** 2, axis=2), axis=0)) if len(truth) else 1.0
             continue
         best = None
         for w in windows:
-            ch = cand_h[w][sel].astype(float)  # (n, M, H, 2)
-            cv = cand_v[w][sel].astype(float)  # (n, M, H)
-            y = truth[sel]
-            wh = np.zeros((n_h, len(H_MODELS)))
-            wv = np.zeros((n_h, len(V_MODELS)))
-            err = np.zeros(n_h)
-            for hi in range(n_h):
-                wh[hi] = fit_simplex_weights(np.transpose(ch[:, :, hi, :], (1, 0, 2)), y[:, hi, :2], prior_h[si, hi])
-                wv[hi] = fit_simplex_weights(np.transpose(cv[:, :, hi], (1, 0))[:, :, None], y[:, hi, 2:3], prior_v[si, hi])
-                ph = np.einsum("nmj,m->nj", ch[:, :, hi, :], wh[hi])
-                pv = cv[:, :, hi] @ wv[hi]
-                err[hi] = np.mean(np.sqrt(np.sum((ph - y[:, hi, :2]) ** 2, axis=1) + (pv - y[:, hi, 2]) ** 2))
-            score = float(np.mean(err[[1, 5, 9, 13, 19]]))  # 1, 3, 5, 7, 10 s
+            total, cells = 0.0, []
+            for ph in (0, 1):
+                sel = in_state & (phase[w] == ph)
+                if sel.sum() < min_points:
+                    cells.append(None)
+                    continue
+                wh, wv, err, sq = fit_cell(sel, w, si, ph)
+                cells.append((wh, wv, err, sq, int(sel.sum())))
+                total += float(np.mean(err[[1, 5, 9, 13, 19]])) * sel.sum()  # 1, 3, 5, 7, 10 s
+            score = total / max(sum(c[4] for c in cells if c), 1)
             if best is None or score < best[0]:
-                best = (score, w, wh, wv, err)
-        score, w, wh, wv, err = best
+                best = (score, w, cells)
+        _score, w, cells = best
         chosen[key] = w
-        w_h[si], w_v[si] = wh, wv
-        ch = cand_h[w][sel].astype(float)
-        cv = cand_v[w][sel].astype(float)
-        y = truth[sel]
-        ph = np.einsum("nmhj,hm->nhj", ch, wh)
-        pv = np.einsum("nmh,hm->nh", cv, wv)
-        rms[si] = np.sqrt(np.mean(np.sum((ph - y[:, :, :2]) ** 2, axis=2) + (pv - y[:, :, 2]) ** 2, axis=0))
-        report[key] = {"window_s": w, "n": int(sel.sum()), "mean_err_1_3_5_10_m": [float(err[i]) for i in (1, 5, 9, 19)]}
+        report[key] = {"window_s": w}
+        for ph, cell in enumerate(cells):
+            if cell is None:
+                continue
+            wh, wv, err, sq, n = cell
+            w_h[si, ph], w_v[si, ph], rms[si, ph] = wh, wv, sq
+            report[key][("straight", "turning")[ph]] = {
+                "n": n, "mean_err_1_3_5_10_m": [float(err[i]) for i in (1, 5, 9, 19)]}
     return {"w_h": w_h, "w_v": w_v, "rms_m": rms, "windows_s": chosen, "report": report}
+
+
+# --------------------------------------------------------------------------- Adams
+ADAMS_GRID = tuple({"window_s": w, "ridge": r, "clamp_margin": c}
+                   for w in (2.0, 3.0, 5.0) for r in (0.3, 3.0, 30.0) for c in (0.25, 1.0))
+
+
+def tune_adams(logs: list[FlightLog], stride_s: float = 3.0) -> dict[str, dict[str, float]]:
+    """Per recognised state (and ``any``): the grid setting of least mean error (1–10 s)."""
+    from plugins.adams import AdamsPredictor
+    from plugins.state_aware import WEIGHT_HORIZONS_S
+
+    hs = np.asarray(WEIGHT_HORIZONS_S)
+    pts = []
+    for log in logs:
+        for end in log.points(stride_s, 20):
+            view = log.view(end)
+            tp = log.truth.positions(view.t[-1] + hs)
+            if np.all(np.isfinite(tp)):
+                pts.append((view, tp, str(log.state[end - 1])))
+    errors = np.zeros((len(ADAMS_GRID), len(pts)))
+    for gi, setting in enumerate(ADAMS_GRID):
+        p = AdamsPredictor(state_aware=False, settings={"any": setting})
+        for j, (view, tp, _st) in enumerate(pts):
+            c = p.predict(view, "any", hs).centres_enu_m
+            errors[gi, j] = float(np.mean(np.linalg.norm(c - tp, axis=1)))
+    states = np.array([st for _v, _t, st in pts])
+    out: dict[str, dict[str, float]] = {}
+    for key in FLIGHT_STATES + ("any",):
+        sel = np.ones(len(pts), bool) if key == "any" else states == key
+        if sel.sum() < 20:
+            continue
+        best = int(np.argmin(errors[:, sel].mean(axis=1)))
+        out[key] = dict(ADAMS_GRID[best])
+    return out
 
 
 # ------------------------------------------------------------------------- calibration
@@ -422,7 +488,7 @@ def _collect_uncalibrated(flights, variants, stride_s, classifier, probability, 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=100, help="first flight seed (default 100)")
     p.add_argument("--flights", type=int, default=16, help="fitting flights (default 16)")
-    p.add_argument("--calibration-flights", type=int, default=16, help="held-out calibration flights (default 16)")
+    p.add_argument("--calibration-flights", type=int, default=12, help="held-out calibration flights (default 12)")
     p.add_argument("--vehicles", type=int, default=2, help="vehicles per flight (default 2)")
     p.add_argument("--duration", type=float, default=300.0, help="seconds per flight (default 300)")
     p.add_argument("--classifier", help="classifier plugin the states come from (default: the config's)")
@@ -466,8 +532,15 @@ def run(args: argparse.Namespace) -> int:
     prior_h, prior_v = sa.DEFAULT_WEIGHTS
     fitted = fit_state_aware(data, prior_h, prior_v)
     for key, rep in fitted["report"].items():
-        print(f"  state-aware {key:<8} window {rep['window_s']:.1f} s, n {rep['n']}, "
-              f"err 1/3/5/10 s " + " ".join(f"{e:.2f}" for e in rep["mean_err_1_3_5_10_m"]), flush=True)
+        for phase in ("straight", "turning"):
+            if phase in rep:
+                print(f"  state-aware {key:<8} {phase:<9} window {rep['window_s']:.1f} s, n {rep[phase]['n']:5d}, "
+                      f"mean error 1/3/5/10 s " + " ".join(f"{e:.2f}" for e in rep[phase]["mean_err_1_3_5_10_m"]),
+                      flush=True)
+
+    adams = tune_adams(logs)
+    for key, setting in adams.items():
+        print(f"  Adams {key:<8} " + ", ".join(f"{k} {v:g}" for k, v in setting.items()), flush=True)
 
     arrays: dict[str, np.ndarray] = {}
     for key, net in nets.items():
@@ -485,6 +558,7 @@ def run(args: argparse.Namespace) -> int:
               "bp_inputs": list(bpnet.INPUT_NAMES), "bp_outputs": list(bpnet.OUTPUT_NAMES),
               "bp_step_s": BP_STEP_S, "bp_horizons_s": list(sa.WEIGHT_HORIZONS_S),
               "bp_hidden": bpnet.N_HIDDEN, "bp_learning_rate": 0.001, "bp_activation": "relu",
+              "adams": adams,
               "state_aware": {"windows_s": fitted["windows_s"], "fade_s": 4.0, "orbit_min_turn_deg": 200.0,
                               "h_models": list(sa.H_MODELS), "v_models": list(sa.V_MODELS),
                               "weight_keys": list(sa.WEIGHT_KEYS), "report": fitted["report"]}}

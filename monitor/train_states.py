@@ -276,12 +276,17 @@ def _platt(f: np.ndarray, positive: np.ndarray) -> tuple[float, float]:
     if positive.all() or not positive.any():
         return -2.0, 0.0
     lr = LogisticRegression(C=1.0).fit(f.reshape(-1, 1), positive.astype(int))
-    return float(-lr.coef_[0, 0]), float(-lr.intercept_[0])
+    a, b = float(-lr.coef_[0, 0]), float(-lr.intercept_[0])
+    if a >= 0.0:  # not monotone in the margin (degenerate calibration set): a plain sigmoid
+        return -2.0, 0.0
+    return a, b
 
 
 def fit_model(X: np.ndarray, y: np.ndarray, X_cal: np.ndarray, y_cal: np.ndarray,
-              seed: int, C: float = DEFAULT_C, variance: float = VARIANCE_KEPT) -> tuple[dict, dict]:
-    """Scaler → PCA(variance) → ten pairwise SVCs. Returns (arrays for ``save_model``, info)."""
+              seed: int, C: float = DEFAULT_C, variance: float = VARIANCE_KEPT,
+              estimators: list | None = None) -> tuple[dict, dict]:
+    """Scaler → PCA(variance) → ten pairwise SVCs. Returns (arrays for ``save_model``, info);
+    the fitted scikit-learn ``SVC`` of each pair is appended to ``estimators`` if given."""
     from sklearn.decomposition import PCA
     from sklearn.svm import SVC
 
@@ -306,6 +311,8 @@ def fit_model(X: np.ndarray, y: np.ndarray, X_cal: np.ndarray, y_cal: np.ndarray
     for i, j in PAIRS:
         m = (y == i) | (y == j)
         svc = SVC(kernel="rbf", C=C, gamma=gamma).fit(Y[m], (y[m] == j).astype(int))
+        if estimators is not None:
+            estimators.append(svc)
         svs.append(svc.support_vectors_.copy())
         coefs.append(svc.dual_coef_[0].copy())
         intercepts.append(float(svc.intercept_[0]))

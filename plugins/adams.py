@@ -22,8 +22,10 @@ integration and combined over the axes by formula (17).
    velocity is limited to ``max_speed_factor`` × the largest speed in the window.
 
 With state recognition (``state_aware=True``, the paper's claim) each flight state has its
-own regression settings (window, penalty, clamp; ``STATE_SETTINGS`` or those trained into
-``monitor/models/predictors.json``); without it one setting serves every state.
+own regression settings (window, penalty, clamp: the paper's five models), chosen per
+state by ``uavmon train predictors`` on the training flights (a small grid, least mean
+error over the horizons) and kept in ``monitor/models/predictors.json``, else
+``STATE_SETTINGS``; without recognition one setting, tuned on every state, serves all.
 """
 
 from __future__ import annotations
@@ -196,6 +198,20 @@ def adams_integrate(f, x0, step_s: float, n_steps: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- plugin
+def _trained_settings(model: str = "") -> dict:
+    """Per-state settings tuned by ``uavmon train predictors`` (header key ``adams``), if
+    the predictors model file is there (an explicitly named one must load)."""
+    from plugins.bpnet import DEFAULT_MODEL_PATH, load_predictor_models
+
+    if not model and not DEFAULT_MODEL_PATH.is_file():
+        return {}
+    header = load_predictor_models(model)["header"]
+    fields = set(AdamsSettings.__dataclass_fields__)
+    return {state: {k: float(v) for k, v in over.items() if k in fields}
+            for state, over in dict(header.get("adams", {})).items()}
+
+
+
 class AdamsPredictor:
     """Formula-(14) velocity field integrated by Adams predictor-corrector (formula (15)).
 
@@ -207,14 +223,15 @@ class AdamsPredictor:
 
     def __init__(self, state_aware: bool = True, step_s: float = 0.25,
                  use_reported_velocity: bool = True, settings: dict | None = None,
-                 pos_noise_m: float = 0.7):
+                 pos_noise_m: float = 0.7, model: str = ""):
         self.state_aware = state_aware
         self.step_s = step_s
         self.use_reported_velocity = use_reported_velocity
         self.pos_noise_m = pos_noise_m
         self.settings = dict(STATE_SETTINGS)
         self.generic = GENERIC_SETTINGS
-        for state, over in (settings or {}).items():
+        trained = _trained_settings(model)
+        for state, over in list(trained.items()) + list((settings or {}).items()):
             if state == "any":
                 self.generic = AdamsSettings(**{**self.generic.__dict__, **over})
             else:

@@ -133,11 +133,14 @@ def fitted_velocity(t: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, float]:
     """Slope of a least-squares line through positions and the RMS residual (m)."""
     if len(t) < 3:
         return np.zeros(3), 1.0
-    tc = t - t[-1]
-    a = np.stack([np.ones_like(tc), tc], axis=1)
-    coef, *_ = np.linalg.lstsq(a, pos, rcond=None)
-    resid = float(np.sqrt(np.mean(np.sum((a @ coef - pos) ** 2, axis=1))))
-    return coef[1], resid
+    tc = t - t.mean()
+    sxx = float(tc @ tc)
+    if not sxx > 0:
+        return np.zeros(3), 1.0
+    mean = pos.mean(axis=0)
+    slope = tc @ (pos - mean) / sxx
+    r = pos - mean - np.outer(tc, slope)
+    return slope, float(np.sqrt(np.sum(r * r) / len(t)))
 
 
 def velocity_consistent(v_rep: np.ndarray, v_fit: np.ndarray, tolerance_m_s: float = 2.0) -> bool:
@@ -394,6 +397,7 @@ class Kinematics:
     turned: float
     resid: float
     dt: float
+    omega_se: float = 0.0  # standard error of omega (rad/s) from the heading fit's residuals
 
 
 def local_slope_velocity(t: np.ndarray, pos: np.ndarray, half_window: int = 4) -> np.ndarray:
@@ -424,25 +428,48 @@ def track_velocities(rows: np.ndarray, use_reported_velocity: bool = True) -> tu
     positions (rows without one take the position slope), else local position slopes.
     Also whether the reported velocity was used."""
     t, pos, vel = rows[:, 0], rows[:, 1:4], rows[:, 4:7]
-    half = max(2, int(round(0.5 / max(float(np.median(np.diff(t))) if len(t) > 1 else 0.1, 1e-3))))
-    v_pos = local_slope_velocity(t, pos, half)
+
+    def slopes() -> np.ndarray:
+        step = float(t[-1] - t[-2]) if len(t) > 1 else 0.1
+        half = max(2, int(round(0.5 / max(step, 1e-3))))
+        return local_slope_velocity(t, pos, half)
+
     if use_reported_velocity and len(rows) >= 3:
         v_fit, _ = fitted_velocity(t[-20:], pos[-20:])
         if velocity_consistent(vel[-1], v_fit):
-            good = np.all(np.isfinite(vel), axis=1)
-            return np.where(good[:, None], vel, v_pos), True
-    return v_pos, False
+            good = np.isfinite(vel).all(axis=1)
+            if good.all():
+                return vel, True
+            return np.where(good[:, None], vel, slopes()), True
+    return slopes(), False
+
+
+def weighted_polyfit(x: np.ndarray, y: np.ndarray, w: np.ndarray, degree: int) -> np.ndarray:
+    """Coefficients (lowest order first) of a weighted least-squares polynomial (normal
+    equations: the degrees used here are 1 and 2 on a few dozen points)."""
+    if degree == 1:
+        sw = float(np.sum(w))
+        mx, my = float(w @ x) / sw, float(w @ y) / sw
+        dx = x - mx
+        sxx = float(w @ (dx * dx))
+        b = float(w @ (dx * (y - my))) / sxx if sxx > 0 else 0.0
+        return np.array([my - b * mx, b])
+    a = np.vander(x, degree + 1, increasing=True)
+    aw = a * w[:, None]
+    return np.linalg.solve(aw.T @ a + 1e-12 * np.eye(degree + 1), aw.T @ y)
 
 
 def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_velocity: bool = True,
-                        turn_window_s: float = 60.0, max_turn_rate_deg_s: float = 40.0) -> Kinematics:
+                        turn_window_s: float = 60.0, max_turn_rate_deg_s: float = 40.0,
+                        with_rates: bool = True) -> Kinematics:
     """Position, velocity, course, turn rate and their rates over the last ``window_s``.
 
     Position: a robust (glitch rejecting) quadratic fit at the newest row. Velocity: the
     reported one when it agrees with the positions, else the fit's. Turn rate: the slope
     of a speed-weighted line through the course angles of the window's velocities
     (unbiased for a steady turn, unlike the curvature of a position quadratic); its
-    rate ``omega_dot`` from the curvature of a quadratic through them.
+    rate ``omega_dot`` from the curvature of a quadratic through them (``with_rates``;
+    otherwise 0, which saves a fit).
     """
     rows = track.tail(window_s)
     n = len(rows)
@@ -462,22 +489,34 @@ def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_veloci
     sp_series = np.hypot(vels[:, 0], vels[:, 1])
     sp = float(math.hypot(v[0], v[1]))
     wmax = math.radians(max_turn_rate_deg_s)
-    omega = omega_dot = a_long = 0.0
+    omega = omega_dot = a_long = omega_se = 0.0
     theta = math.atan2(v[1], v[0])
     use = keep & (sp_series > 1.0)
     if sp > 1.0 and use.sum() >= 4:
         heading = np.unwrap(np.arctan2(vels[use, 1], vels[use, 0]))
         tu = tc[use]
         w = sp_series[use]
-        hc = np.polynomial.polynomial.polyfit(tu, heading, 1, w=w)
+        # np.polynomial's polyfit weights the residuals by w (least squares of w·r), i.e.
+        # w² here: keep that weighting.
+        w2 = w * w
+        hc = weighted_polyfit(tu, heading, w2, 1)
         omega = float(np.clip(hc[1], -wmax, wmax))
-        if use.sum() >= 12:
-            hc2 = np.polynomial.polynomial.polyfit(tu, heading, 2, w=w)
+        r = heading - hc[0] - hc[1] * tu
+        sxx = float(np.sum(w2 * (tu - np.sum(w2 * tu) / np.sum(w2)) ** 2))
+        if len(tu) > 2 and sxx > 0:
+            # Residual wobble (gusts, noise) as the slope's standard error; rows are
+            # correlated at high rates, so count one independent sample per 0.5 s.
+            n_eff = max(3.0, min(len(tu), (tu[-1] - tu[0]) / 0.5 + 1))
+            omega_se = math.sqrt(float(np.sum(w2 * r * r)) / float(np.sum(w2)) / max(n_eff - 2, 1)
+                                 * float(np.sum(w2)) / sxx)
+        if with_rates and use.sum() >= 12:
+            hc2 = weighted_polyfit(tu, heading, w2, 2)
             omega_dot = float(np.clip(2.0 * hc2[2], -0.2, 0.2))
-        sc = np.polynomial.polynomial.polyfit(tu, sp_series[use], 1)
-        a_long = float(sc[1])
+        if with_rates:
+            sc = weighted_polyfit(tu, sp_series[use], np.ones(len(tu)), 1)
+            a_long = float(sc[1])
     turned = turning_episode(track, omega, turn_window_s) if abs(omega) > math.radians(2.0) else 0.0
-    return Kinematics(p0, v, acc, sp, theta, omega, a_long, omega_dot, turned, resid, dt)
+    return Kinematics(p0, v, acc, sp, theta, omega, a_long, omega_dot, turned, resid, dt, omega_se)
 
 
 def turning_episode(track: Track, omega: float, window_s: float = 40.0,
@@ -519,15 +558,22 @@ def robust_poly_fit(t: np.ndarray, pos: np.ndarray, degree: int = 2, min_thresho
     a = np.vander(t, degree + 1, increasing=True)
     coef = np.zeros((degree + 1, 3))
     resid = 1.0
+    eye = 1e-12 * np.eye(degree + 1)
     for _ in range(passes + 1):
         if keep.sum() < degree + 2:
             break
-        coef, *_ = np.linalg.lstsq(a[keep], pos[keep], rcond=None)
-        r = np.linalg.norm(a @ coef - pos, axis=1)
-        resid = float(np.sqrt(np.mean(r[keep] ** 2)))
-        med = float(np.median(r[keep]))
-        mad = float(np.median(np.abs(r[keep] - med)))
-        new_keep = r <= max(min_threshold_m, med + 3.0 * 1.4826 * mad)
+        ak = a[keep] if not keep.all() else a
+        pk = pos[keep] if not keep.all() else pos
+        coef = np.linalg.solve(ak.T @ ak + eye, ak.T @ pk)
+        d = a @ coef - pos
+        r = np.sqrt(np.einsum("ij,ij->i", d, d))
+        rk = r[keep]
+        resid = float(np.sqrt(np.mean(rk * rk)))
+        med = float(np.median(rk))
+        threshold = max(min_threshold_m, med + 3.0 * 1.4826 * float(np.median(np.abs(rk - med))))
+        if rk.max() <= threshold and keep.all():
+            break
+        new_keep = r <= threshold
         if np.array_equal(new_keep, keep):
             break
         keep = new_keep

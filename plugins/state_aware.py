@@ -23,11 +23,13 @@ The recognised state chooses the models' parameters and weights them:
   the circle's table or the turn's.
 * Vertical candidates: ``vz`` (the current vertical speed held), ``vz_fade`` (fading
   with ``fade_s``), ``hold`` (level off now).
-* Centre at horizon h: ``Σ_m w_h[state, h, m] c_m(h)`` and likewise vertically, with
-  weights summing to one, fitted by least squares on training flights (``uavmon train
-  predictors``) per recognised state and horizon and shipped in
+* Centre at horizon h: ``Σ_m w_h[state, phase, h, m] c_m(h)`` and likewise vertically,
+  with weights summing to one, fitted on training flights (``uavmon train predictors``:
+  least mean distance, the metric of formula (26)) per recognised state, turning phase
+  (straight or turning: the current turn rate, shrunk by its uncertainty, against
+  3 °/s) and horizon, and shipped in
   ``monitor/models/predictors.npz``; without that file, ``DEFAULT_WEIGHTS`` below
-  (the straight states go straight, turns fade, orbits orbit).
+  (straight goes straight, turns end, orbits orbit).
 
 ``state_aware=False`` uses the weights fitted on every state together (the "without
 state recognition" variant measured by ``uavmon evaluate prediction``).
@@ -35,6 +37,7 @@ state recognition" variant measured by ``uavmon evaluate prediction``).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -53,6 +56,8 @@ WEIGHT_KEYS = FLIGHT_STATES + ("any",)
 #: Horizons the weight tables are given at; other horizons are interpolated.
 WEIGHT_HORIZONS_S = tuple(round(0.5 * k, 1) for k in range(1, 21))
 
+#: Within each state the weights differ between straight (|ω| below this) and turning.
+TURNING_RATE_DEG_S = 3.0
 #: Turned-so-far grid (deg) of the expected-remaining-turn tables.
 REMAINING_GRID_DEG = np.arange(0.0, 1081.0, 10.0)
 
@@ -70,25 +75,22 @@ DEFAULT_WINDOWS_S = {"climb": 2.0, "level": 2.0, "circle": 4.0, "turn": 2.0, "de
 
 
 def _default_weights() -> tuple[np.ndarray, np.ndarray]:
+    """Untrained weights (states + any, phase straight/turning, H, models)."""
     n_s, n_h = len(WEIGHT_KEYS), len(WEIGHT_HORIZONS_S)
-    wh = np.zeros((n_s, n_h, len(H_MODELS)))
-    wv = np.zeros((n_s, n_h, len(V_MODELS)))
+    wh = np.zeros((n_s, 2, n_h, len(H_MODELS)))
+    wv = np.zeros((n_s, 2, n_h, len(V_MODELS)))
     for i, s in enumerate(WEIGHT_KEYS):
-        if s == "circle":
-            wh[i, :, H_MODELS.index("orbit_rest")] = 1.0
-        elif s == "turn":
-            wh[i, :, H_MODELS.index("ct_rest")] = 1.0
-        elif s == "any":
-            wh[i, :, H_MODELS.index("ct")] = 1.0
-        else:
-            wh[i, :, H_MODELS.index("ct_fade")] = 1.0
-        wv[i, :, V_MODELS.index("vz_fade" if s in ("climb", "descent", "any") else "vz")] = 1.0
+        wh[i, 0, :, H_MODELS.index("cv")] = 1.0
+        turning = {"circle": "orbit_rest", "turn": "ct_rest", "any": "ct"}.get(s, "ct_fade")
+        wh[i, 1, :, H_MODELS.index(turning)] = 1.0
+        wv[i, :, :, V_MODELS.index("vz_fade" if s in ("climb", "descent", "any") else "vz")] = 1.0
     return wh, wv
 
 
 DEFAULT_WEIGHTS = _default_weights()
 #: RMS error (m) per horizon used as the spread shape when no trained table is shipped.
 DEFAULT_RMS_M = np.array([0.5 + 0.15 * h + 0.06 * h * h for h in WEIGHT_HORIZONS_S])
+N_PHASES = 2
 
 
 # ------------------------------------------------------------------------- pure core
@@ -210,6 +212,17 @@ def orbit_path(track: Track, k: Kinematics, taus: np.ndarray, min_turn_rad: floa
     return orbit, leave
 
 
+def effective_omega(k: Kinematics) -> float:
+    """The turn rate shrunk towards zero when it is not clearly above its own uncertainty,
+    ``ω·ω²/(ω² + (2·se)²)``: gust wobble in straight flight is not a turn."""
+    return k.omega * k.omega ** 2 / (k.omega ** 2 + (2.0 * k.omega_se) ** 2 + 1e-12)
+
+
+def turning_phase(omega: float) -> int:
+    """0 straight, 1 turning: |ω| against ``TURNING_RATE_DEG_S`` (the level definition)."""
+    return int(abs(omega) >= math.radians(TURNING_RATE_DEG_S))
+
+
 def expected_remaining_deg(turned_deg: float, table: np.ndarray) -> float:
     """Expected turn still to come (deg) after ``turned_deg``, from a table on
     ``REMAINING_GRID_DEG`` (the mean of ``total − turned`` over manoeuvres longer than that)."""
@@ -235,6 +248,7 @@ def candidates(track: Track, k: Kinematics, taus: np.ndarray, fade_s: float = 4.
     the circle's is used in the circle state, the turn's otherwise."""
     rem = remaining or DEFAULT_REMAINING
     v_h = k.v[0:2]
+    k = dataclasses.replace(k, omega=effective_omega(k))
     cv = k.p0[0:2] + taus[:, None] * v_h[None, :]
     ct = k.p0[0:2] + arc_displacements(v_h, k.omega, taus)
     ct_fade = k.p0[0:2] + fading_arc(v_h, k.omega, taus, fade_s)
@@ -271,7 +285,7 @@ class StateAwarePredictor:
         self.use_reported_velocity = use_reported_velocity
         w_h, w_v = DEFAULT_WEIGHTS
         self.windows = dict(DEFAULT_WINDOWS_S)
-        rms = np.tile(DEFAULT_RMS_M, (len(WEIGHT_KEYS), 1))
+        rms = np.tile(DEFAULT_RMS_M, (len(WEIGHT_KEYS), N_PHASES, 1))
         self.fade_s, self.orbit_min_turn_deg = 4.0, 200.0
         self.remaining = dict(DEFAULT_REMAINING)
         self.trained = False
@@ -290,7 +304,7 @@ class StateAwarePredictor:
                     rms = arrays["sa__rms_m"].astype(float)
                 except KeyError as e:
                     raise ModelFileError(f"{models['path']}: array {e.args[0]} missing") from e
-                want = (len(WEIGHT_KEYS), len(WEIGHT_HORIZONS_S))
+                want = (len(WEIGHT_KEYS), N_PHASES, len(WEIGHT_HORIZONS_S))
                 if (w_h.shape != want + (len(H_MODELS),) or w_v.shape != want + (len(V_MODELS),)
                         or rms.shape != want):
                     raise ModelFileError(f"{models['path']}: state-aware weights have the wrong shape")
@@ -315,25 +329,27 @@ class StateAwarePredictor:
         return state if self.state_aware and state in FLIGHT_STATES else "any"
 
     def kinematics(self, track: Track, state: str) -> Kinematics:
-        return estimate_kinematics(track, self.windows[self.key(state)], self.use_reported_velocity)
+        return estimate_kinematics(track, self.windows[self.key(state)], self.use_reported_velocity,
+                                   with_rates=False)
 
-    def _weights_at(self, key: str, hs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _weights_at(self, key: str, phase: int, hs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         i = WEIGHT_KEYS.index(key)
-        if len(hs) == len(self._wh_grid) and np.allclose(hs, self._wh_grid):
-            return self.w_h[i], self.w_v[i], self.rms[i]
+        w_h, w_v, rms = self.w_h[i, phase], self.w_v[i, phase], self.rms[i, phase]
+        if len(hs) == len(self._wh_grid) and np.array_equal(hs, self._wh_grid):
+            return w_h, w_v, rms
         grid = self._wh_grid
 
         def interp(table: np.ndarray) -> np.ndarray:
             return np.stack([np.interp(hs, grid, table[:, m]) for m in range(table.shape[1])], axis=1)
 
-        return interp(self.w_h[i]), interp(self.w_v[i]), np.interp(hs, grid, self.rms[i])
+        return interp(w_h), interp(w_v), np.interp(hs, grid, rms)
 
     def predict(self, track: Track, state: str, horizons_s: np.ndarray) -> PredictedPath:
         hs = np.asarray(horizons_s, dtype=float)
         key = self.key(state)
         k = self.kinematics(track, state)
         horiz, vert = candidates(track, k, hs, self.fade_s, self.orbit_min_turn_deg, state, self.remaining)
-        w_h, w_v, rms = self._weights_at(key, hs)
+        w_h, w_v, rms = self._weights_at(key, turning_phase(effective_omega(k)), hs)
         centres = combine(horiz, vert, w_h, w_v)
         sigma = np.hypot(rms, k.resid)
         return PredictedPath(hs, centres, sigma)

@@ -36,8 +36,8 @@ def star_polygons(draw, max_vertices: int = 12, scale: float = 500.0):
     return xy
 
 
-def fence_on(frame: LocalFrame, xy: np.ndarray, kind: str, **kw):
-    lat, lon, _ = frame.to_geodetic(xy[:, 0], xy[:, 1], 0.0)
+def fence_on(local: LocalFrame, xy: np.ndarray, kind: str, **kw):
+    lat, lon, _ = local.to_geodetic(xy[:, 0], xy[:, 1], 0.0)
     return polygon_fence("p", kind, list(zip(lat.tolist(), lon.tolist())), **kw)
 
 
@@ -196,3 +196,32 @@ def test_concave_polygon_ray_along_an_edge():
     for e, n in [(-5, 10), (15, 10.0001), (15, 20), (25, 10), (35, 30), (5, 30 - 1e-4), (25, 0.5)]:
         inside = poly.contains(Point(e, n))
         assert violates(fence, frame, np.array([[e, n, 0.0]]))[0] == (inside or poly.exterior.distance(Point(e, n)) < 1e-6)
+
+
+@settings(max_examples=25)
+@given(polys=st.lists(star_polygons(scale=150), min_size=1, max_size=4), data=st.data(),
+       kinds=st.lists(st.sampled_from(["inclusion", "exclusion"]), min_size=4, max_size=4),
+       ceiling=st.one_of(st.none(), st.floats(20, 150)))
+def test_broad_phase_never_changes_a_verdict(polys, data, kinds, ceiling):
+    """A scene reused over a flight (anchored bounds) says exactly what a fresh one says."""
+    frame = LocalFrame(47.0, 8.0, 400.0)
+    extra = {} if ceiling is None else {"ceiling_m": ceiling, "frame": "home"}
+    fences = [fence_on(frame, xy, kinds[i], **extra) for i, xy in enumerate(polys)]
+    fences.append(circle_fence("c", "exclusion", *_geo(frame, polys[0][0]), 30.0))
+    persistent = project(fences, frame, max_alt_m=400.0 + 120.0)
+    p = np.array([data.draw(st.floats(-800, 800)), data.draw(st.floats(-800, 800)), 60.0])
+    v = np.array([data.draw(st.floats(-25, 25)), data.draw(st.floats(-25, 25)), 0.0])
+    radii = 1.0 + H
+    for _ in range(20):
+        v = v + np.array([data.draw(st.floats(-3, 3)), data.draw(st.floats(-3, 3)), data.draw(st.floats(-1, 1))])
+        p = p + v
+        centres = p + H[:, None] * v
+        a = assess(persistent, p, H, centres, radii, margin_m=2.0)
+        b = assess(project(fences, frame, max_alt_m=520.0), p, H, centres, radii, margin_m=2.0)
+        assert list(a.observed) == list(b.observed)
+        assert list(a.held) == list(b.held)
+        assert np.array_equal(np.isnan(a.time_to_breach_s), np.isnan(b.time_to_breach_s))
+        assert np.allclose(a.time_to_breach_s, b.time_to_breach_s, equal_nan=True)
+        exact = b.observed > 0
+        assert np.allclose(a.clearance_m[exact], b.clearance_m[exact])
+        assert np.all(a.clearance_m <= b.clearance_m + 1e-9)  # bounds are lower bounds

@@ -299,3 +299,24 @@ def test_on_the_edge_is_a_breach_for_both_kinds():
     beside = np.array([[50.0, -0.01, 0.0], [50.0, 0.01, 0.0]])
     assert list(violates(polygon_fence("in", "inclusion", verts), frame, beside)) == [True, False]
     assert list(violates(polygon_fence("out", "exclusion", verts), frame, beside)) == [False, True]
+
+
+# --------------------------------------------------------------------------- uavmon fence check
+
+
+def test_fence_check_prints_what_it_understood(capsys):
+    from monitor.cli import main
+
+    path = str(ROOT / "deploy" / "fences" / "example.geojson")
+    assert main(["fence", "check", path]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"{path}: 5 fences:") and "exclusion 'airport'" in out
+
+
+def test_fence_check_bad_file_is_one_line_and_exit_2(tmp_path, capsys):
+    from monitor.cli import main
+
+    path = write(tmp_path, _mutated(_set(2, radius_m=-1)))
+    assert main(["fence", "check", path]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "feature 2 ('mast'): circle (Point) without a positive radius_m" in err

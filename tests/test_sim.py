@@ -241,11 +241,13 @@ def test_glitches_jump_tens_of_metres_and_come_back():
     samples = list(samples_from_mavlink(stream))
     frame = LocalFrame(*spec.home)
     e, n, _ = frame.to_enu([s.lat_deg for s in samples], [s.lon_deg for s in samples], 0.0)
-    err = np.hypot(e - truths[0].e_m, n - truths[0].n_m)
+    tr = truths[0]
+    t = np.array([s.t_s for s in samples])
+    err = np.hypot(e - np.interp(t, tr.t_unix_s, tr.e_m), n - np.interp(t, tr.t_unix_s, tr.n_m))
     jumped = err > 10.0
     assert 0.001 < jumped.mean() < 0.2        # a few short jumps ...
     assert err[jumped].max() <= 61.0 and err[jumped].min() >= 10.0
-    assert np.median(err) < 0.01              # ... and otherwise exact
+    assert np.median(err) < 0.1               # ... and otherwise exact (3 ms send delay)
 
 
 def test_replay_through_the_converter_matches_truth():
@@ -474,10 +476,89 @@ def test_cli_writes_a_tlog(tmp_path, capsys):
     ["--zone", "1,2"], ["--udp", "nohost"], ["--udp", "h:99999"], ["--types", "blimp"],
     ["--rate", "0"], ["--scenario", "loop"], ["--outage", "5"], ["--vehicles", "0"],
     ["--bad-field-rate", "2"], ["--scenario", "breach", "--duration", "30"],
-    ["--sysid-base", "250", "--vehicles", "10"], ["--speed", "-1"],
+    ["--sysid-base", "250", "--vehicles", "10"], ["--speed", "-1"], ["--damage-rate", "2"],
+    ["--reboot", "-1"], ["--reboot", "500"], ["--link-delay", "-1"], ["--seed", "-3"],
 ], ids=lambda a: " ".join(a))
 def test_cli_bad_values_raise_config_error(argv, tmp_path):
     extra = [] if "--udp" in argv or "--speed" in argv else ["--tlog", str(tmp_path / "x.tlog")]
     with pytest.raises(ConfigError) as info:
         sim_cli.run(_parse(argv + extra))
     assert "\n" not in str(info.value)
+
+
+def test_framer_is_byte_identical_to_pymavlink():
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from monitor.sim.mavlink_out import Framer
+
+    mav = mavlink2.MAVLink(None, srcSystem=7, srcComponent=1)
+    cases = {
+        "GLOBAL_POSITION_INT": [123456, 473977420, -85455940, 500000, 12000, 100, -200, 0, 0],
+        "ATTITUDE": [5, 0.1, float("nan"), -3.0, 0.0, 0.0, 0.0],
+        "GPS_RAW_INT": [10**9, 3, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 0, 0],
+        "SCALED_IMU": [1, -2, 3, -1000, 5, 6, 7, 8, 9, 10, 2500],
+        "SCALED_PRESSURE": [1, 950.5, 0.1, 2000, 0],
+        "VFR_HUD": [12.5, 11.0, 359, 55, 530.2, -1.5],
+        "HEARTBEAT": [2, 12, 157, 0x04040000, 4, 3],
+        }
+    for name, row in cases.items():
+        mav.seq = 200
+        expected = getattr(mav, name.lower() + "_encode")(*row).pack(mav)
+        assert Framer(name).frame(list(row), 200, 7, 1) == expected, name
+
+
+def test_reboot_restarts_the_boot_clock(tmp_path):
+    path = tmp_path / "reboot.tlog"
+    write_tlog(str(path), SimSpec(vehicles=2, seed=4, duration_s=60.0, reboot_s=30.0,
+                                  start_unix_s=1.7e9, sensors=SensorSpec(dropouts=False)))
+    boots = [(m._timestamp - 1.7e9, m.time_boot_ms) for sid, _c, name, m in _messages(path)
+             if name == "GLOBAL_POSITION_INT" and sid == 1]
+    before = [b for t, b in boots if t < 30.0]
+    after = [(t, b) for t, b in boots if t >= 30.0]
+    assert before[-1] > 30_000 and after[0][0] >= 35.9
+    assert 5_500 <= after[0][1] <= 6_500 and all(b1 < b2 for (_, b1), (_, b2)
+                                                  in zip(after, after[1:]))
+
+
+def test_damaged_and_duplicated_frames():
+    spec = SimSpec(vehicles=1, seed=3, duration_s=60.0, frame_damage_rate=0.05,
+                   duplicate_rate=0.05, sensors=SensorSpec(dropouts=False))
+    stream, truths = simulate(spec)
+    records = list(stream)
+    clean = list(simulate(SimSpec(vehicles=1, seed=3, duration_s=60.0,
+                                  sensors=SensorSpec(dropouts=False)))[0])
+    assert 1.03 * len(clean) < len(records) < 1.07 * len(clean)
+    assert all(a[0] <= b[0] for a, b in zip(records, records[1:]))
+    from pymavlink.dialects.v20 import common as mavlink2
+    parser = mavlink2.MAVLink(None)
+    parser.robust_parsing = True
+    good = 0
+    for _t, _sid, data in records:
+        good += sum(1 for m in parser.parse_buffer(data) or [] if m.get_type() != "BAD_DATA")
+    assert 0.9 * len(clean) < good < len(records)
+    repeats = sum(1 for a, b in zip(records, records[1:]) if a[2] == b[2])
+    assert 0.03 * len(clean) < repeats < 0.07 * len(clean)
+    counts: dict[str, int] = {}
+    samples = list(samples_from_mavlink(records, counts))
+    assert len(samples) > 0.9 * len(truths[0])
+
+
+def test_udp_per_vehicle_sockets_use_one_source_port_each():
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(0.2)
+    stats = send_udp(SimSpec(vehicles=3, seed=2, duration_s=3.0), "127.0.0.1",
+                     rx.getsockname()[1], speed=0.0, per_vehicle_sockets=True)
+    ports: dict[int, set[int]] = {}
+    try:
+        while True:
+            data, addr = rx.recvfrom(65536)
+            ports.setdefault(data[5], set()).add(addr[1])
+    except socket.timeout:
+        pass
+    finally:
+        rx.close()
+    assert sorted(ports) == [1, 2, 3]
+    assert all(len(p) == 1 for p in ports.values())
+    assert len(set.union(*ports.values())) == 3 == len(stats["source_ports"])

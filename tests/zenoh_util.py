@@ -134,7 +134,9 @@ class Router:
 def client_config(endpoint: str, config_file: str | Path | None = None,
                   overrides: dict[str, Any] | None = None) -> zenoh.Config:
     conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
-    settings = {"mode": "client", "connect/endpoints": [endpoint],
+    from monitor.bus import RECONNECT  # consumers retry a lost router as the service does
+
+    settings = {"mode": "client", "connect/endpoints": [endpoint], "connect/retry": RECONNECT,
                 "scouting/multicast/enabled": False, **(overrides or {})}
     for key, value in settings.items():
         conf.insert_json5(key, json.dumps(value))
@@ -327,19 +329,81 @@ def uavmon_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "monitor.cli", *args]
 
 
-def start_uavmon(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
-    return subprocess.Popen(uavmon_cmd(*args), cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True,
-                            env={**os.environ, **(env or {})})
+class Proc:
+    """A ``uavmon`` subprocess whose output (stdout and stderr) is collected by a thread."""
+
+    def __init__(self, *args: str, env: dict[str, str] | None = None):
+        self.args = args
+        self.popen = subprocess.Popen(uavmon_cmd(*args), cwd=ROOT, stdout=subprocess.PIPE,
+                                      stderr=subprocess.STDOUT, text=True, bufsize=1,
+                                      env={**os.environ, **(env or {})})
+        self.pid = self.popen.pid
+        self._lock = threading.Lock()
+        self._lines: list[tuple[float, str]] = []
+        self._reader = threading.Thread(target=self._read, name=f"uavmon {args[0]} output", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for text in self.popen.stdout:
+            with self._lock:
+                self._lines.append((time.monotonic(), text.rstrip("\n")))
+
+    def lines(self) -> list[str]:
+        with self._lock:
+            return [t for _, t in self._lines]
+
+    def timed_lines(self) -> list[tuple[float, str]]:
+        with self._lock:
+            return list(self._lines)
+
+    def output(self) -> str:
+        return "\n".join(self.lines())
+
+    def wait_for(self, text: str, timeout_s: float) -> bool:
+        """True once a line containing ``text`` appeared (False on timeout or exit)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if any(text in line for line in self.lines()):
+                return True
+            if self.popen.poll() is not None:
+                self._reader.join(timeout=2)
+                return any(text in line for line in self.lines())
+            time.sleep(0.05)
+        return False
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+    def stop(self, timeout_s: float = 10.0) -> int:
+        """SIGTERM, then SIGKILL if it does not end; the exit code."""
+        if self.popen.poll() is None:
+            self.popen.send_signal(signal.SIGTERM)
+        try:
+            self.popen.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.popen.kill()
+            self.popen.wait(timeout=10)
+        self._reader.join(timeout=5)
+        return self.popen.returncode
+
+    def kill(self) -> None:
+        if self.popen.poll() is None:
+            self.popen.kill()
+            self.popen.wait(timeout=10)
+        self._reader.join(timeout=5)
 
 
-def stop_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> str:
-    """SIGTERM, then SIGKILL if it does not end; returns what it printed."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        out, _ = proc.communicate(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, _ = proc.communicate()
-    return out or ""
+def write_circle_fence(path: Path, lat_deg: float = 47.3977, lon_deg: float = 8.5456,
+                       radius_m: float = 400.0, name: str = "no-fly") -> Path:
+    """An exclusion circle around the ``MavlinkFeed`` start: breach alerts at once."""
+    fence = {"type": "FeatureCollection", "features": [{
+        "type": "Feature", "properties": {"name": name, "type": "exclusion", "radius_m": radius_m},
+        "geometry": {"type": "Point", "coordinates": [lon_deg, lat_deg]}}]}
+    path.write_text(json.dumps(fence), encoding="utf-8")
+    return path
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

@@ -3,9 +3,9 @@
 In: a seeded synthetic scene — ``--fences`` fences (half polygons of ``--vertices``
 vertices, star-shaped and often concave, half circles; a quarter of them inclusion
 fences) around a vehicle flying a curving path at 15 m/s — and a predicted path of 20
-horizons (0.5 … 10 s) with growing envelope radii. Out: per-update wall time of
+horizons (0.5 … 10 s) with growing envelope radii. Out: per-update wall and CPU time of
 ``GeofenceMonitor.update`` (checks + alert lifecycle), mean / median / p99 in µs, for two
-scenes: ``spread`` (fences scattered over ±3 km, as in a real fence file) and
+scenes: ``spread`` (fences scattered over ±1.5 km, as in a real fence file) and
 ``cluster`` (every fence within ~300 m of the vehicle, so no fence can be skipped).
 A benchmark, not a test: it prints figures and never fails on them (target ≤ 100 µs).
 """
@@ -23,6 +23,7 @@ from alerts.fences import Fence, circle_fence, polygon_fence
 from alerts.rules import GeofenceMonitor
 from monitor.config import AlertConfig, GeofenceConfig
 from monitor.geo import LocalFrame
+from monitor.messages import TelemetrySample
 from monitor.protocols import PredictedPath
 
 HOME = LocalFrame(47.397742, 8.545594, 488.0)
@@ -70,22 +71,26 @@ def measure(fences: list[Fence], n_updates: int, seed: int, radius_m: float) -> 
     t, p, v = flight(n_updates, rng, radius_m)
     radii = 1.0 + 1.2 * HORIZONS_S
     paths = [PredictedPath(HORIZONS_S, p[i] + HORIZONS_S[:, None] * v[i], radii) for i in range(n_updates)]
+    lat, lon, alt = HOME.to_geodetic(p[:, 0], p[:, 1], p[:, 2])
+    samples = [TelemetrySample(1, 1.7e9 + t[i], float(lat[i]), float(lon[i]), float(alt[i]),
+                               vn_m_s=float(v[i, 1]), ve_m_s=float(v[i, 0]), vd_m_s=-float(v[i, 2]))
+               for i in range(n_updates)]
     for i in range(min(200, n_updates)):  # warm up (projection, caches)
-        gm.update(1.7e9 + t[i], HOME, p[i], paths[i], radii, None)
+        gm.update(1.7e9 + t[i], HOME, p[i], paths[i], radii, samples[i])
     gm = GeofenceMonitor(1, fences, AlertConfig(), GeofenceConfig())
-    out = np.empty(n_updates)
+    wall = np.empty(n_updates)
+    cpu = np.empty(n_updates)
     alerts = 0
-    clock = time.perf_counter_ns
+    clock, cpu_clock = time.perf_counter_ns, time.thread_time_ns
     gc.disable()
     try:
         for i in range(n_updates):
-            t0 = clock()
-            alerts += len(gm.update(1.7e9 + t[i], HOME, p[i], paths[i], radii, None))
-            out[i] = clock() - t0
+            c0, t0 = cpu_clock(), clock()
+            alerts += len(gm.update(1.7e9 + t[i], HOME, p[i], paths[i], radii, samples[i]))
+            wall[i], cpu[i] = clock() - t0, cpu_clock() - c0
     finally:
         gc.enable()
-    measure.alerts = alerts  # type: ignore[attr-defined]
-    return out / 1000.0
+    return wall / 1000.0, cpu / 1000.0, alerts
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -101,13 +106,15 @@ def run(args: argparse.Namespace) -> int:
     print(f"geofence checks per vehicle update: {args.fences} fences "
           f"({(args.fences + 1) // 2} polygons of {args.vertices} vertices, {args.fences // 2} circles), "
           f"{len(HORIZONS_S)} horizons, {args.updates} updates")
-    print(f"{'scene':8s} {'mean µs':>8s} {'p50 µs':>8s} {'p99 µs':>8s} {'max µs':>8s} {'alerts':>7s}")
+    print(f"{'scene':8s} {'':5s} {'mean µs':>8s} {'p50 µs':>8s} {'p99 µs':>8s} {'max µs':>8s} {'alerts':>7s}")
     for name in scenes:
-        spread = 3000.0 if name == "spread" else 300.0
+        spread = 1500.0 if name == "spread" else 300.0
         rng = np.random.default_rng(args.seed)
         fences = make_scene(args.fences, args.vertices, spread, rng)
-        us = measure(fences, args.updates, args.seed + 1, spread)
-        print(f"{name:8s} {us.mean():8.1f} {np.percentile(us, 50):8.1f} {np.percentile(us, 99):8.1f} "
-              f"{us.max():8.1f} {measure.alerts:7d}")  # type: ignore[attr-defined]
-    print("target: <= 100 µs per update (mean); timings depend on the machine and its load")
+        wall, cpu, alerts = measure(fences, args.updates, args.seed + 1, spread)
+        for label, us in (("wall", wall), ("cpu", cpu)):
+            print(f"{name if label == 'wall' else '':8s} {label:5s} {us.mean():8.1f} {np.percentile(us, 50):8.1f} "
+                  f"{np.percentile(us, 99):8.1f} {us.max():8.1f} {alerts if label == 'wall' else '':>7}")
+    print("target: <= 100 µs per update. wall = elapsed, cpu = this thread's CPU time (what a "
+          "loaded, shared machine does not inflate); both depend on the machine")
     return 0

@@ -42,6 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-wind", action="store_true", help="still air (no wind or gusts)")
     parser.add_argument("--glitch-rate", type=float, default=0.5,
                         help="GPS glitches per minute (0.5)")
+    parser.add_argument("--link-delay", type=float, default=0.0, metavar="S",
+                        help="radio buffering: record times lag up to S seconds now and then")
     parser.add_argument("--param-ranges", default="train", choices=("train", "test"),
                         help="vehicle parameter set (train)")
     parser.add_argument("--outage", metavar="START,DURATION",
@@ -52,6 +54,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="send vx = vy = vz = 0 in GLOBAL_POSITION_INT")
     parser.add_argument("--bad-field-rate", type=float, default=0.0,
                         help="fraction of messages with a NaN or out-of-range field")
+    parser.add_argument("--reboot", type=float, metavar="S",
+                        help="the first vehicle's autopilot reboots at S (its clock restarts)")
+    parser.add_argument("--damage-rate", type=float, default=0.0,
+                        help="fraction of frames damaged (bad CRC, cut short, garbage)")
+    parser.add_argument("--duplicate-rate", type=float, default=0.0,
+                        help="fraction of frames delivered twice")
     parser.add_argument("--companion", action="store_true",
                         help="also send heartbeats from a radio (component 68)")
     parser.add_argument("--sysid-base", type=int, default=1,
@@ -89,7 +97,7 @@ def spec_from_args(args: argparse.Namespace) -> SimSpec:
     sensors = SensorSpec(noise=not args.no_noise, gps_bias=not args.no_noise,
                          glitches=not args.no_glitches, dropouts=not args.no_dropouts,
                          baro_drift=not args.no_baro_drift, wind=not args.no_wind,
-                         glitch_rate_per_min=args.glitch_rate)
+                         glitch_rate_per_min=args.glitch_rate, link_delay_s=args.link_delay)
     spec = SimSpec(
         vehicles=args.vehicles, seed=args.seed, duration_s=args.duration, rate_hz=args.rate,
         vehicle_types=types, sensors=sensors, scenario=args.scenario,
@@ -98,7 +106,9 @@ def spec_from_args(args: argparse.Namespace) -> SimSpec:
         gps_no_fix=(_floats(args.gps_no_fix, 2, "--gps-no-fix")  # type: ignore[arg-type]
                     if args.gps_no_fix else None),
         zero_velocity=args.zero_velocity, bad_field_rate=args.bad_field_rate,
-        companion=args.companion, param_ranges=args.param_ranges, sysid_base=args.sysid_base)
+        companion=args.companion, param_ranges=args.param_ranges, sysid_base=args.sysid_base,
+        reboot_s=args.reboot, frame_damage_rate=args.damage_rate,
+        duplicate_rate=args.duplicate_rate)
     return validate(spec)
 
 

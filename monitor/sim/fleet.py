@@ -15,7 +15,6 @@ seed give the same bytes, and switching a sensor effect off changes nothing else
 from __future__ import annotations
 
 import dataclasses
-import heapq
 import select
 import socket
 import struct
@@ -28,24 +27,31 @@ import numpy as np
 from ..errors import ConfigError, InputError
 from ..geo import LocalFrame
 from .kinematics import add_gusts, attitude_and_imu
-from .mavlink_out import vehicle_messages
+from .mavlink_out import Schedule, pack, vehicle_schedule
 from .mission import plan_flight
 from .sensors import build_streams
 from .spec import DEFAULT_ZONE, SimSpec, VehicleParams, draw_vehicle, validate
 from .truth import TruthTrack, make_truth, truth_path, write_truth_csv
 
-_STREAMS = ("params", "mission", "gusts", "sensors", "link", "faults", "jitter")
+# Appending a name keeps every earlier stream (and so every earlier flight) unchanged.
+_STREAMS = ("params", "mission", "gusts", "sensors", "link", "faults", "jitter", "damage")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class VehicleRun:
-    """One simulated vehicle: its parameters, truth and (lazy) messages."""
+    """One simulated vehicle: its parameters, truth and message schedule.
+
+    ``messages()`` packs this vehicle's messages alone (lazily)."""
 
     system_id: int
     params: VehicleParams
     truth: TruthTrack
-    messages: Iterator[tuple[float, int, bytes]]
+    schedule: Schedule
+    start_unix_s: float
     meta: dict
+
+    def messages(self) -> Iterator[tuple[float, int, bytes]]:
+        return pack([self.schedule], self.start_unix_s)
 
 
 def simulate_vehicle(spec: SimSpec, index: int) -> VehicleRun:
@@ -66,9 +72,13 @@ def simulate_vehicle(spec: SimSpec, index: int) -> VehicleRun:
     sent = np.where(gpi.sent, np.where((gpi.bad > 0) | gpi.fields["no_fix"], 2, 1), 0)
     sysid = spec.sysid_base + index
     truth = make_truth(sysid, vehicle_type, kin, gpi.t_s, sent, frame, spec.start_unix_s)
-    messages = vehicle_messages(sysid, params, streams, spec.start_unix_s, rng["jitter"])
+    damaging = spec.frame_damage_rate > 0.0 or spec.duplicate_rate > 0.0
+    schedule = vehicle_schedule(sysid, params, streams, rng["jitter"],
+                                spec.sensors.link_delay_s,
+                                rng["damage"] if damaging else None,
+                                spec.frame_damage_rate, spec.duplicate_rate)
     meta = dict(meta, wind_en_m_s=kin.wind_en_m_s, segments=len(kin.segments))
-    return VehicleRun(sysid, params, truth, messages, meta)
+    return VehicleRun(sysid, params, truth, schedule, spec.start_unix_s, meta)
 
 
 def simulate(spec: SimSpec) -> tuple[Iterator[tuple[float, int, bytes]], list[TruthTrack]]:
@@ -78,10 +88,7 @@ def simulate(spec: SimSpec) -> tuple[Iterator[tuple[float, int, bytes]], list[Tr
     """
     validate(spec)
     runs = [simulate_vehicle(spec, k) for k in range(spec.vehicles)]
-    if len(runs) == 1:
-        stream = runs[0].messages
-    else:
-        stream = heapq.merge(*(r.messages for r in runs), key=lambda m: m[0])
+    stream = pack([r.schedule for r in runs], spec.start_unix_s)
     return stream, [r.truth for r in runs]
 
 
@@ -120,8 +127,11 @@ def send_udp(spec: SimSpec, host: str = "127.0.0.1", port: int = 14550, speed: f
 
     ``speed`` 1 is real time, > 1 faster, 0 as fast as possible. The messages come from
     one socket bound to an ephemeral port on 127.0.0.1 (or one per vehicle). Every datagram
-    arriving on those sockets is counted (a passive monitor sends none). The flight's UNIX
-    start is the wall clock at the call.
+    arriving on those sockets is counted (a passive monitor sends none). Flight time 0 is
+    the wall clock when sending starts (after the set-up); it is returned as
+    ``start_unix_s`` (the truth of the flight is ``simulate`` of the same spec with that
+    start). Also returned: ``send_errors``, ``source_ports`` and ``received_first`` (up to
+    16 datagrams that came back, for diagnosis).
     """
     if not speed >= 0.0:
         raise ConfigError(f"sim: speed must be >= 0, got {speed!r}")
@@ -165,6 +175,7 @@ def send_udp(spec: SimSpec, host: str = "127.0.0.1", port: int = 14550, speed: f
     rx.start()
     sent = sent_bytes = errors = 0
     t0_wall = time.monotonic()
+    t0_unix = time.time()       # the wall clock at flight time 0 (after the set-up)
     t0_sim = spec.start_unix_s
     addr = (host, int(port))
     try:
@@ -202,4 +213,5 @@ def send_udp(spec: SimSpec, host: str = "127.0.0.1", port: int = 14550, speed: f
     return {"messages_sent": sent, "bytes_sent": sent_bytes,
             "bytes_received": received["bytes"], "packets_received": received["packets"],
             "duration_s": time.monotonic() - t0_wall, "send_errors": errors,
+            "start_unix_s": t0_unix,
             "source_ports": ports, "received_first": received["first"]}

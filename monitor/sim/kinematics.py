@@ -122,7 +122,8 @@ def fly(params: VehicleParams, start: KinState, planner: Planner, duration_s: fl
     k_z = 1.0 - math.exp(-dt / params.tau_vz_s)
     k_w = 1.0 - math.exp(-dt / params.tau_turn_s)
     bank_max = params.bank_max_rad
-    sin, cos, sqrt, atan, tan, atan2 = math.sin, math.cos, math.sqrt, math.atan, math.tan, math.atan2
+    sin, cos, sqrt, atan, tan = math.sin, math.cos, math.sqrt, math.atan, math.tan
+    atan2 = math.atan2
     half_pi = math.pi / 2
 
     t0 = start.t_s
@@ -228,11 +229,6 @@ def transform(track: KinTrack, rotate_rad: float, shift_en_m: tuple[float, float
         seg_index=track.seg_index, state_code=track.state_code, seg_t_s=track.seg_t_s,
         seg_turned_deg=track.seg_turned_deg, wind_en_m_s=wind, segments=track.segments,
         seg_start_s=track.seg_start_s)
-
-
-def rotate_point(e: float, n: float, rotate_rad: float) -> tuple[float, float]:
-    c, s = math.cos(rotate_rad), math.sin(rotate_rad)
-    return e * c + n * s, -e * s + n * c
 
 
 def _first_order(x: np.ndarray, tau_s: float, dt: float) -> np.ndarray:

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ConfigError
-from .kinematics import G_M_S2, KinState, KinTrack, Segment, fly, rotate_point, transform
+from .kinematics import G_M_S2, KinState, KinTrack, Segment, fly, transform
 from .spec import RANGES, TURN_RATE_DEG_S, VehicleParams, draw
 
 #: Margin the random part of a scenario flight keeps from the zone's edge (m).
@@ -454,8 +454,8 @@ def plan_flight(params: VehicleParams, rng: np.random.Generator, split: str,
     else:
         raise ConfigError(f"sim: cannot place a {scenario} flight for zone {zone!r}")
     rot, shift = placement
-    e0, n0 = rotate_point(0.0, 0.0, rot)
-    placed_start = KinState(0.0, e0 + shift[0], n0 + shift[1], start.u_m, rot, start.speed_m_s)
+    # The scripted run started at the origin heading north: placed, it starts at the shift.
+    placed_start = KinState(0.0, shift[0], shift[1], start.u_m, rot, start.speed_m_s)
     wind = _placed_wind(params, rot)
     keep_out = (ce, cn, zr + KEEP_OUT_MARGIN_M + 20.0)
     n_script = len(script.segments)

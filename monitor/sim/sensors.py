@@ -12,7 +12,8 @@ GLOBAL_POSITION_INT) + glitches (a jump of 15–60 m held 0.2–2 s, in both, wh
 reported velocity stays true); fused altitude = truth + barometer drift (random walk) +
 noise; velocity, attitude, gyro, accelerometer and pressure with white noise. Losses:
 isolated messages (Bernoulli), multi-second silences (Poisson starts, 1–5 s), and the
-spec's outage. Every switch only zeroes its own effect: the random draws are the same
+spec's outage (and the reboot's silence, after which the boot clock restarts from
+zero). Each stream has its own random phase and ±2 ms scheduling jitter. Every switch only zeroes its own effect: the random draws are the same
 whatever is switched, so a flight with noise off is the same flight.
 """
 
@@ -30,6 +31,7 @@ from .spec import SensorSpec, SimSpec, VehicleParams
 M_PER_HPA = 8.3          # near sea level, for converting baro errors to altitude
 GEOID_M = 48.0           # ellipsoid − MSL at the default home (Zurich)
 MAG_NED_MGAUSS = (210.0, 15.0, 430.0)
+REBOOT_SILENCE_S = 6.0   # a rebooting autopilot sends nothing for this long
 STREAM_RATES = ("HEARTBEAT", "GLOBAL_POSITION_INT", "ATTITUDE", "SCALED_PRESSURE",
                 "SCALED_IMU", "GPS_RAW_INT", "VFR_HUD")
 
@@ -65,9 +67,14 @@ class Streams:
 
 
 def _times(duration_s: float, rate_hz: float, rng: np.random.Generator) -> np.ndarray:
+    """Scheduled measurement times: a random phase, the nominal period, and the few
+    milliseconds of scheduling jitter a real autopilot's streams show."""
     period = 1.0 / rate_hz
     phase = rng.uniform(0.0, period)
-    return np.arange(phase, duration_s, period)
+    t = np.arange(phase, duration_s, period)
+    jitter = min(0.002, 0.1 * period)
+    t = t + rng.uniform(-jitter, jitter, len(t))
+    return np.clip(t, 0.0, duration_s - 1e-6)
 
 
 def _gauss_markov(rng: np.random.Generator, t: np.ndarray, sigma: float, tau_s: float,
@@ -183,7 +190,17 @@ def build_streams(index: int, spec: SimSpec, params: VehicleParams, track: KinTr
         return np.where(hit, kind, 0)
 
     out = Streams()
-    ms = lambda t: np.round((t + boot) * 1000.0).astype(np.int64)  # noqa: E731
+    reboot = spec.reboot_s if index == 0 else None
+    if reboot is not None:
+        # The autopilot is silent while it boots, then its clock starts again from zero.
+        silences.append((float(reboot), REBOOT_SILENCE_S))
+
+    def boot_s(t: np.ndarray) -> np.ndarray:
+        if reboot is None:
+            return t + boot
+        return np.where(t < reboot, t + boot, t - reboot)
+
+    ms = lambda t: np.round(boot_s(t) * 1000.0).astype(np.int64)  # noqa: E731
     qnh = params.qnh_hpa
 
     # --- GLOBAL_POSITION_INT ----------------------------------------------------------
@@ -244,7 +261,7 @@ def build_streams(index: int, spec: SimSpec, params: VehicleParams, track: KinTr
     lon_i[nf] = 0
     alt_mm = np.round((pu + home_alt) * 1000.0).astype(np.int64)
     out.streams.append(Stream("GPS_RAW_INT", t, {
-        "time_usec": np.round((t + boot) * 1e6).astype(np.int64),
+        "time_usec": np.round(boot_s(t) * 1e6).astype(np.int64),
         "fix_type": np.where(nf, 1, 3), "lat": lat_i, "lon": lon_i, "alt": alt_mm,
         "eph": eph.astype(np.int64), "epv": np.round(1.6 * eph).astype(np.int64),
         "vel": np.round(speed * 100.0).astype(np.int64),

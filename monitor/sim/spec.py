@@ -25,8 +25,8 @@ vertical-speed lag τ (s)    0.4–1.2            0.8–1.6          first-order
 turn-rate / bank lag τ (s)  0.2–0.6            0.3–0.9          turn rate (MC), bank (FW)
 drag coefficient (1/s)      0.15–0.40          —                MC tilt against airspeed
 angle of attack (deg)       —                  2–5              FW pitch above flight path
-turn rate (deg/s)           6–29 ∩ feasible    6–29 ∩ feasible   per turn
-circle radius (m)           12–80              feasible–95      per circle
+turn rate (deg/s)           6–29 ∩ feasible    6–29 ∩ feasible  per turn
+circle radius (m)           12–80              30–95 ∩ feas.    per circle
 wind (m/s)                  0–10               0–10             constant, random direction
 gust σ / wind               0.01–0.03          0.01–0.03        + 0.03 m/s floor
 ==========================  =================  ===============  ==========================
@@ -73,11 +73,19 @@ class SensorSpec:
     baro_drift: bool = True     # slow barometer drift (also in the fused altitude)
     wind: bool = True           # wind and gusts (off: still air)
     glitch_rate_per_min: float = 0.5
+    #: Radio buffering: record times lag up to this many seconds now and then (0: off).
+    link_delay_s: float = 0.0
 
 
 @dataclass(frozen=True)
 class SimSpec:
-    """A fleet simulation. Vehicle k (0-based) has system id ``sysid_base + k``."""
+    """A fleet simulation. Vehicle k (0-based) has system id ``sysid_base + k``.
+
+    Faults for robustness tests: ``outage``, ``gps_no_fix`` and ``reboot_s`` apply to the
+    first vehicle; ``zero_velocity``, ``bad_field_rate`` (NaN / out-of-range fields),
+    ``frame_damage_rate`` (bad CRC, cut short, garbage), ``duplicate_rate`` and
+    ``companion`` (heartbeats from component 68 of the same system id) to all.
+    """
 
     vehicles: int = 3
     seed: int = 0
@@ -96,6 +104,9 @@ class SimSpec:
     companion: bool = False
     param_ranges: str = "train"            # "train" | "test": disjoint parameter ranges
     gps_no_fix: tuple[float, float] | None = None  # (start_s, duration_s), first vehicle
+    reboot_s: float | None = None          # first vehicle's autopilot reboots at this time
+    frame_damage_rate: float = 0.0         # fraction of frames with a bad CRC, cut or garbage
+    duplicate_rate: float = 0.0            # fraction of frames delivered twice
 
 
 def validate(spec: SimSpec) -> SimSpec:
@@ -145,12 +156,19 @@ def validate(spec: SimSpec) -> SimSpec:
             if len(window) != 2 or not all(math.isfinite(v) for v in window) \
                     or window[0] < 0 or window[1] <= 0:
                 bad(f"{name} must be (start_s >= 0, duration_s > 0), got {window!r}")
-    if not (0.0 <= spec.bad_field_rate <= 1.0):
-        bad(f"bad field rate must be 0..1, got {spec.bad_field_rate!r}")
+    for name in ("bad_field_rate", "frame_damage_rate", "duplicate_rate"):
+        value = getattr(spec, name)
+        if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
+            bad(f"{name.replace('_', ' ')} must be 0..1, got {value!r}")
+    if spec.reboot_s is not None and not (math.isfinite(spec.reboot_s)
+                                          and 0.0 < spec.reboot_s < spec.duration_s):
+        bad(f"reboot time must lie within the flight, got {spec.reboot_s!r}")
     if spec.param_ranges not in PARAM_SETS:
         bad(f"param ranges must be train or test, got {spec.param_ranges!r}")
     if not (0.0 <= spec.sensors.glitch_rate_per_min <= 60.0):
         bad(f"glitch rate must be 0..60 per minute, got {spec.sensors.glitch_rate_per_min!r}")
+    if not (0.0 <= spec.sensors.link_delay_s <= 30.0):
+        bad(f"link delay must be 0..30 s, got {spec.sensors.link_delay_s!r}")
     return spec
 
 
