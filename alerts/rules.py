@@ -95,9 +95,9 @@ def assess(scene: Scene, position_enu: np.ndarray, horizons_s: np.ndarray | None
     """The levels of one update against every column of ``scene`` (pure, vectorised).
 
     ``clearance_m`` is exact wherever a level is observed or held, a lower bound elsewhere
-    (``Scene.bounded_clearance``). ``union`` = (inclusion columns, target column) folds several inclusion fences into one
-    (``max`` of their clearances); the caller then ignores the other columns. A NaN
-    centre shows nothing; a NaN radius shows the centre only.
+    (``Scene.bounded_clearance``). ``union`` = (inclusion columns, target column) folds
+    several inclusion fences into one (``max`` of their clearances); the caller then
+    ignores the other columns. A NaN centre shows nothing; a NaN radius counts as 0.
     """
     p0 = np.asarray(position_enu, dtype=float).reshape(3)
     have_path = horizons_s is not None and centres_enu_m is not None and len(horizons_s)

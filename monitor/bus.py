@@ -147,11 +147,18 @@ def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
     except ConfigError:
         raise
     except Exception as e:  # zenoh raises ZError with its own message
-        raise ConfigError(f"zenoh config: {e}") from e
+        where = f"zenoh config {cfg.config_file}" if cfg.config_file else "zenoh config"
+        raise ConfigError(f"{where}: {_zenoh_text(e)}") from e
     _check_files(zc, f"zenoh config {path}" if path else "zenoh config")
     if path:
         _warn_if_readable(path, zc)
     return zc
+
+
+def _zenoh_text(error: BaseException) -> str:
+    """Zenoh's message on one line, without the Rust source location it ends with."""
+    text = re.sub(r"\s+at \S+\.rs:\d+\.?\s*$", "", str(error)).strip()
+    return " ".join(part.strip() for part in text.splitlines() if part.strip(" |"))
 
 
 def _unreachable(error: Exception) -> bool:
@@ -174,7 +181,7 @@ def open_session(cfg: ZenohConfig, retry_for_s: float = 0.0) -> zenoh.Session:
                 delay = min(2 * delay, RETRY_MAX_S)
                 continue
             raise ServiceError(f"cannot open Zenoh session ({cfg.mode}, listen={list(cfg.listen)}, "
-                               f"connect={list(cfg.connect)}): {e}") from e
+                               f"connect={list(cfg.connect)}): {_zenoh_text(e)}") from e
 
 
 class Bus:
@@ -236,7 +243,7 @@ class Bus:
         except Exception as e:
             raise ServiceError(f"cannot open Zenoh session ({self.cfg.mode}, "
                                f"listen={list(self.cfg.listen)}, connect={list(self.cfg.connect)}): "
-                               f"{e}") from e
+                               f"{_zenoh_text(e)}") from e
 
     def _connect_loop(self) -> None:
         delay = RETRY_MIN_S
@@ -246,7 +253,7 @@ class Bus:
             except ServiceError as e:
                 if self.connect_attempts in (2, 10) or self.connect_attempts % 100 == 0:
                     log.warning("still no Zenoh router (%d attempts): %s", self.connect_attempts,
-                                e.__cause__ or e)
+                                _zenoh_text(e.__cause__ or e))
                 delay = min(2 * delay, RETRY_MAX_S)
                 continue
             except Exception:  # never let the connector die silently

@@ -56,6 +56,9 @@ class DatabaseConfig:
     path: str = "uavmon.db"
     batch_size: int = 500
     flush_interval_s: float = 0.5
+    #: Cap on the database file in MiB (0: none). Past it rows are dropped and counted,
+    #: exactly as on a full disk; publishing and alerting go on.
+    max_size_mb: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -255,9 +255,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"\nbreach flights: {'type':11s} {'n':>3s} {'entered':>7s} {'alerted':>7s} {'preceded':>8s} "
               f"{'lead med':>8s} {'lead min':>8s} {'warn lead':>9s} {'delay med':>9s} {'delay max':>9s}")
         for vtype, r in res["breach"].items():
+            share = None if r["preceded_share"] is None else 100 * r["preceded_share"]
             print(f"               {vtype:11s} {r['flights']:3d} {r['entered']:7d} {r['breach_alerts']:7d} "
-                  f"{r['preceded']:4d} ({_fmt(100 * r['preceded_share'] if r['preceded_share'] is not None else None, '.0f')}%)"
-                  f" {_fmt(r['median_lead_s']):>7s}s {_fmt(r['min_lead_s']):>7s}s {_fmt(r['median_warning_lead_s']):>8s}s"
+                  f"{r['preceded']:4d} ({_fmt(share, '.0f')}%)"
+                  f" {_fmt(r['median_lead_s']):>7s}s {_fmt(r['min_lead_s']):>7s}s"
+                  f" {_fmt(r['median_warning_lead_s']):>8s}s"
                   f" {_fmt(r['median_delay_s'], '.2f'):>8s}s {_fmt(r['max_delay_s'], '.2f'):>8s}s")
         print(f"               targets: every breach preceded, median lead >= {LEAD_TARGET_S:g} s, "
               f"delay <= {DELAY_TARGET_S:g} s")

@@ -173,13 +173,16 @@ def evaluate_training_windows(model, jobs: int, log=print):
 
 
 def evaluate_test_flights(model_path: str, n_flights: int, seed: int, skip_s: float, jobs: int,
-                          classifier_options: dict, duration_s: float = 600.0, log=print):
+                          classifier_options: dict, duration_s: float = 600.0, log=print,
+                          degrade: tuple[str, ...] = ()):
     """Confusion of the full classifier on unseen test flights, and the raw updates."""
     from .train_states import flight_specs, run_flights
 
     specs = flight_specs(n_flights, seed, "test", duration_s)
-    log(f"simulating {n_flights} test flights (seed {seed}, param_ranges=test) ...")
-    u = run_flights(specs, jobs=jobs, model_path=model_path, classifier_options=classifier_options)
+    log(f"simulating {n_flights} test flights (seed {seed}, param_ranges=test"
+        + (f", without {', '.join(degrade)}" if degrade else "") + ") ...")
+    u = run_flights(specs, jobs=jobs, model_path=model_path, classifier_options=classifier_options,
+                    degrade=degrade)
     keep, truth = causal_truth(u.state, u.predicted, u.seg_t_s, u.turned_deg, skip_s)
     return confusion(truth[keep], u.predicted[keep]), u
 
@@ -252,6 +255,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-train", action="store_true",
                         help="do not regenerate and score the training windows")
     parser.add_argument("--hysteresis-updates", type=int, default=3)
+    parser.add_argument("--degrade", default="",
+                        help="telemetry removed from the test flights, comma-separated: "
+                             "attitude, pressure, velocity, imu (robustness)")
     parser.add_argument("--db", default="", help="history database whose states table is scored")
     parser.add_argument("--truth", default="", help="simulator .tlog or .truth.csv for --db")
     parser.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1))
@@ -265,6 +271,13 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("evaluate states: --db and --truth go together")
     if args.skip < 0 or args.test_flights < 0:
         raise ConfigError("evaluate states: --skip and --test-flights must be >= 0")
+    from .train_states import DEGRADE_FIELDS
+
+    degrade = tuple(d.strip() for d in args.degrade.split(",") if d.strip())
+    unknown = [d for d in degrade if d not in DEGRADE_FIELDS]
+    if unknown:
+        raise ConfigError(f"evaluate states: unknown --degrade {', '.join(unknown)} "
+                          f"(choices: {', '.join(DEGRADE_FIELDS)})")
     print(RULES)
     if args.db:
         c = evaluate_database(args.db, args.truth, args.skip)
@@ -287,10 +300,11 @@ def run(args: argparse.Namespace) -> int:
     if args.test_flights:
         c_test, u = evaluate_test_flights(
             model.path, args.test_flights, args.test_seed, args.skip, max(1, args.jobs),
-            {"hysteresis_updates": args.hysteresis_updates}, args.duration)
+            {"hysteresis_updates": args.hysteresis_updates}, args.duration, degrade=degrade)
         print(format_table(
             f"\nTest flights ({args.test_flights} flights, seed {args.test_seed}, parameter ranges "
-            f"'test'; every update with hysteresis; {int(c_test.sum())} of {len(u.t_s)} updates scored)",
+            f"'test'{', without ' + '+'.join(degrade) if degrade else ''}; every update with "
+            f"hysteresis; {int(c_test.sum())} of {len(u.t_s)} updates scored)",
             c_test, "test"))
         heat_map(c_test, "unseen test flights (causal scoring)", out / "confusion_test.png")
         written.append(out / "confusion_test.png")

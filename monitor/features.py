@@ -34,18 +34,21 @@ features do not depend on where the flight happened, on its heading or on the tu
 direction.
 
 Extension beyond the paper (deliberate): ``turned_deg``, the net course change of the
-current turning episode (``TurnEpisode``: it starts when the course changed by more than
-6° in 2 s and ends when it changed by less than 5° in 5 s, or reversed), capped at
-``TURNED_CAP_DEG``. A causal monitor cannot tell a turn from the start of an orbit until
-the heading has turned half a revolution; with this feature an orbit is recognised once
-past 180° although the 4 s window alone looks the same. It does not go through the PCA
-(which would discard one feature uncorrelated with the 75 others): the classifier appends
-it, standardised and weighted, to the principal components.
+current turning episode (``TurnEpisode``: the course of the velocity over 4 s; an episode
+starts when it changed by more than 6° in 3 s and ends when it changed by less than 5° in
+5 s for 1.5 s, or reversed; a track restart after a gap of under 10 s continues it),
+capped at ``TURNED_CAP_DEG``. A causal monitor cannot tell a turn from the start of an
+orbit until the heading has turned half a revolution; with this feature an orbit is
+recognised once past 180° although the 4 s window alone looks the same (and a slow orbit
+in wind, whose ground course rate falls below a level flight's 3°/s on its upwind side,
+stays an orbit). It does not go through the PCA (which would discard one feature
+uncorrelated with the 75 others): the classifier appends it, standardised and weighted, to
+the principal components.
 
 Window: ``WINDOW_S`` = 4 s of signals (40 rows at 10 Hz, 8 at 2 Hz); a vector is produced
 once ``MIN_WINDOW_S`` of signals exist after a (re)start of the track. Per update only the
 new rows' signals are computed (``FeatureExtractor``); the batch functions
-(``row_signals``, ``window_stats``) define the same numbers for tests and training.
+(``row_signal``, ``position_signals``, ``window_stats``) define the same numbers for tests and training.
 """
 
 from __future__ import annotations

@@ -14,8 +14,10 @@ Before MAVSDK sees a byte, ``monitor.frames`` splits it into frames so that the 
 is kept, the number of tracked system ids is bounded (a burst from hundreds of unknown ids
 is counted, not tracked), and two sources claiming one system id are noticed and reported.
 
-MAVSDK callbacks only append to an ``Inbox`` (a bounded deque: full means counted drops)
-and, when the consumer sleeps, wake it with ``loop.call_soon_threadsafe``.
+Each link is read by its own thread, so receipt times stay true and MAVSDK keeps being fed
+while the event loop is busy. MAVSDK callbacks only append to an ``Inbox`` (a bounded
+deque: full means counted drops) and, when the consumer sleeps, wake it with
+``loop.call_soon_threadsafe``.
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ import collections
 import logging
 import os
 import re
+import select
+import socket
 import threading
 import time
 from dataclasses import dataclass
@@ -40,6 +44,7 @@ log = logging.getLogger("uavmon.ingest")
 
 #: A second source may take over a system id once its first source is silent this long.
 SOURCE_HANDOVER_S = 3.0
+READ_TIMEOUT_S = 0.2
 #: Distinct unknown system ids remembered for the report (beyond: counted only).
 MAX_UNKNOWN_IDS_REPORTED = 64
 
@@ -80,10 +85,12 @@ class Inbox:
         self._waiting = False
         self.dropped = 0
         self.received = 0
+        self.last_offer_s = 0.0  # wall time of the newest item offered (liveness)
 
     def offer(self, item) -> None:
         """Any thread. Never blocks: a full inbox drops the item and counts it."""
         self.received += 1
+        self.last_offer_s = item[0]
         if len(self._items) >= self._maxlen:
             self.dropped += 1
             return
@@ -108,17 +115,6 @@ class Inbox:
         return items
 
 
-class _UdpReceiver(asyncio.DatagramProtocol):
-    def __init__(self, ingest: "MavlinkIngest", name: str):
-        self.ingest, self.name = ingest, name
-
-    def datagram_received(self, data: bytes, addr) -> None:
-        self.ingest.feed(data, f"udp:{addr[0]}:{addr[1]}")
-
-    def error_received(self, exc: Exception) -> None:
-        log.debug("udp %s: %s", self.name, exc)
-
-
 class MavlinkIngest:
     """Links → frame checks → MAVSDK → per-system MavlinkDirect taps → ``Inbox``."""
 
@@ -130,9 +126,10 @@ class MavlinkIngest:
         self._tracked: set[int] = set()
         self._owner: dict[int, tuple[str, float]] = {}
         self._taps: dict[int, tuple] = {}
-        self._transports: list = []
-        self._tasks: list[asyncio.Task] = []
+        self._sockets: list[socket.socket] = []
+        self._threads: list[threading.Thread] = []
         self._threads_stop = threading.Event()
+        self._feed_lock = threading.Lock()
         self.mavsdk = None
         self.stats = collections.Counter()
         self.unknown_ids: dict[int, int] = {}
@@ -166,46 +163,72 @@ class MavlinkIngest:
 
     async def _open(self, link: Link) -> None:
         if link.scheme == "udp":
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 2**20)
             try:
-                transport, _ = await self._loop.create_datagram_endpoint(
-                    lambda: _UdpReceiver(self, f"{link.host}:{link.port}"),
-                    local_addr=(link.host, link.port))
+                sock.bind((link.host, link.port))
             except OSError as e:
+                sock.close()
                 raise ServiceError(f"cannot listen for MAVLink on udp {link.host}:{link.port}: {e}") from e
-            self._transports.append(transport)
+            sock.settimeout(READ_TIMEOUT_S)
+            self._sockets.append(sock)
+            target, name = self._udp_reader, f"udp {link.host}:{link.port}"
             log.info("listening for MAVLink on udp %s:%d (receive only)", link.host, link.port)
         elif link.scheme == "tcp":
-            self._tasks.append(asyncio.create_task(self._tcp_reader(link)))
+            target, name = self._tcp_reader, f"tcp {link.host}:{link.port}"
         else:
-            thread = threading.Thread(target=self._serial_reader, args=(link,), daemon=True,
-                                      name=f"serial {link.device}")
-            thread.start()
+            target, name = self._serial_reader, f"serial {link.device}"
+        thread = threading.Thread(target=target, args=(link,), daemon=True, name=name)
+        thread.start()
+        self._threads.append(thread)
 
-    async def _tcp_reader(self, link: Link) -> None:
-        name, backoff = f"tcp:{link.host}:{link.port}", 0.5
-        while True:
+    # Each link has its own reader thread, so that receipt times stay true and MAVSDK keeps
+    # being fed even while the event loop is busy; what the pipeline cannot take in time
+    # is dropped, counted, at the bounded inboxes.
+    def _udp_reader(self, link: Link) -> None:
+        sock = self._sockets[-1]
+        while not self._threads_stop.is_set():
             try:
-                reader, writer = await asyncio.open_connection(link.host, link.port)
+                data, addr = sock.recvfrom(65536)
+            except socket.timeout:
+                continue
+            except OSError as e:
+                if not self._threads_stop.is_set():
+                    log.error("udp %s:%d: %s", link.host, link.port, e)
+                return
+            self.feed(data, f"udp:{addr[0]}:{addr[1]}")
+
+    def _tcp_reader(self, link: Link) -> None:
+        name, backoff = f"tcp:{link.host}:{link.port}", 0.5
+        while not self._threads_stop.is_set():
+            try:
+                sock = socket.create_connection((link.host, link.port), timeout=2.0)
             except OSError as e:
                 log.debug("%s: %s; retrying in %.1f s", name, e, backoff)
-                await asyncio.sleep(backoff)
+                self._threads_stop.wait(backoff)
                 backoff = min(backoff * 2, 10.0)
                 continue
             log.info("reading MAVLink from %s (receive only)", name)
             backoff, tail = 0.5, b""
-            try:
-                while data := await reader.read(65536):
+            sock.settimeout(READ_TIMEOUT_S)
+            with sock:
+                while not self._threads_stop.is_set():
+                    try:
+                        data = sock.recv(65536)
+                    except socket.timeout:
+                        continue
+                    except OSError as e:
+                        log.warning("%s: %s", name, e)
+                        break
+                    if not data:
+                        break
                     tail = self.feed(tail + data, name, stream=True)
-            except OSError as e:
-                log.warning("%s: %s", name, e)
-            finally:
-                writer.close()
 
     def _serial_reader(self, link: Link) -> None:
         import termios
 
         try:
-            fd = os.open(link.device, os.O_RDONLY | os.O_NOCTTY)
+            fd = os.open(link.device, os.O_RDONLY | os.O_NOCTTY | os.O_NONBLOCK)
             attrs = termios.tcgetattr(fd)
             speed = getattr(termios, f"B{link.baud}")
             attrs[4] = attrs[5] = speed
@@ -215,22 +238,25 @@ class MavlinkIngest:
             log.error("cannot open serial %s at %d baud: %s", link.device, link.baud, e)
             return
         tail, name = b"", f"serial:{link.device}"
-        while not self._threads_stop.is_set():
-            try:
+        try:
+            while not self._threads_stop.is_set():
+                ready, _, _ = select.select([fd], [], [], READ_TIMEOUT_S)
+                if not ready:
+                    continue
                 data = os.read(fd, 4096)
-            except OSError as e:
-                log.error("%s: %s", name, e)
-                break
-            if data:
-                tail = self.feed(tail + data, name, stream=True, threadsafe=True)
-        os.close(fd)
+                if data:
+                    tail = self.feed(tail + data, name, stream=True)
+        except OSError as e:
+            log.error("%s: %s", name, e)
+        finally:
+            os.close(fd)
 
     async def stop(self) -> None:
         self._threads_stop.set()
-        for t in self._tasks:
-            t.cancel()
-        for tr in self._transports:
-            tr.close()
+        for thread in self._threads:
+            await asyncio.to_thread(thread.join, 2 * READ_TIMEOUT_S + 1.0)
+        for sock in self._sockets:
+            sock.close()
         if self.mavsdk is not None:
             from mavsdk import log_unsubscribe
 
@@ -242,13 +268,15 @@ class MavlinkIngest:
             self.mavsdk = None
 
     # ---- bytes in --------------------------------------------------------------------
-    def feed(self, data: bytes, source: str, stream: bool = False, threadsafe: bool = False) -> bytes:
+    def feed(self, data: bytes, source: str, stream: bool = False) -> bytes:
         """Check frames of ``data`` from ``source`` and pass the accepted ones to MAVSDK.
 
-        Returns the incomplete tail (for stream links, to prepend to the next read)."""
-        if threadsafe:
-            self._loop.call_soon_threadsafe(self.feed, data, source, stream)
-            return b""
+        Any thread (one lock for all links). Returns the incomplete tail (for stream
+        links, to prepend to the next read)."""
+        with self._feed_lock:
+            return self._feed(data, source, stream)
+
+    def _feed(self, data: bytes, source: str, stream: bool) -> bytes:
         frames, tail, garbage = split_frames(data)
         stats = self.stats
         stats["bytes_received"] += len(data)

@@ -97,8 +97,9 @@ class Service:
         try:
             self.bus = Bus(self.cfg.zenoh)
             if self.cfg.database.path:
-                self.writer = StoreWriter(self.cfg.database.path, self.cfg.database.batch_size,
-                                          self.cfg.database.flush_interval_s)
+                db = self.cfg.database
+                self.writer = StoreWriter(db.path, db.batch_size, db.flush_interval_s,
+                                          max_size_mb=db.max_size_mb)
                 self.writer.start()
             context = SinkContext(publish=self.bus.publish,
                                   store=_AlertStore(self.writer, self.flights) if self.writer else None,
@@ -253,10 +254,12 @@ class Service:
             for v in list(self.vehicles.values()):
                 if not v.is_vehicle:
                     continue
-                if v.online and now - v.last_seen_s > timeout:
+                # Liveness from the inbox too: a busy pipeline must not make a vehicle "lost".
+                seen = max(v.last_seen_s, v.inbox.last_offer_s)
+                if v.online and now - seen > timeout:
                     v.online = False
                     self.bus.forget(v.system_id, "prediction")
-                    log.warning("vehicle %d lost (silent for %.1f s)", v.system_id, now - v.last_seen_s)
+                    log.warning("vehicle %d lost (silent for %.1f s)", v.system_id, now - seen)
                     self._publish_status(v)
                     if self.writer and v.flight_id is not None:
                         self.writer.call("end_flight", v.flight_id, v.last_seen_s)

@@ -251,7 +251,7 @@ class HistoryStore:
     """
 
     def __init__(self, path: str, batch_size: int = 500, *, create: bool = True,
-                 busy_timeout_s: float = 5.0):
+                 busy_timeout_s: float = 5.0, max_size_mb: float = 0.0):
         self.path = str(path)
         self.batch_size = max(1, int(batch_size))
         self.dropped = 0  # rows given up after a failed retry
@@ -274,6 +274,11 @@ class HistoryStore:
             self.conn.execute("PRAGMA journal_mode=WAL")
             self.conn.execute("PRAGMA synchronous=NORMAL")
             self.version = migrate(self.conn, self.path)
+            if max_size_mb > 0:
+                # A cap on the file (SQLite pages): once reached, writes fail as on a full
+                # disk, and are retried once, then dropped and counted.
+                page = self.conn.execute("PRAGMA page_size").fetchone()[0]
+                self.conn.execute(f"PRAGMA max_page_count = {max(1, int(max_size_mb * 2**20 / page))}")
         except sqlite3.DatabaseError as e:
             self.conn.close()
             raise InputError(f"{self.path}: not a usable SQLite database ({e})") from e
@@ -537,9 +542,10 @@ class StoreWriter:
     """
 
     def __init__(self, path: str, batch_size: int = 500, flush_interval_s: float = 0.5,
-                 max_pending: int = 200_000, busy_timeout_s: float = 5.0):
+                 max_pending: int = 200_000, busy_timeout_s: float = 5.0, max_size_mb: float = 0.0):
         self.path = str(path)
         self.busy_timeout_s = busy_timeout_s
+        self.max_size_mb = max_size_mb
         self.batch_size = batch_size
         self.flush_interval_s = flush_interval_s
         self.max_pending = max_pending
@@ -641,7 +647,8 @@ class StoreWriter:
     def _run(self) -> None:
         try:
             self._store = HistoryStore(self.path, self.batch_size,
-                                       busy_timeout_s=self.busy_timeout_s)
+                                       busy_timeout_s=self.busy_timeout_s,
+                                       max_size_mb=self.max_size_mb)
         except BaseException as e:  # reported to start()
             self._open_error = e
             self._opened.set()

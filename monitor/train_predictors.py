@@ -297,7 +297,7 @@ def sa_dataset(logs: list[FlightLog], windows: Iterable[float], stride_s: float 
                 cand_h[w].append(h.astype(np.float32))
                 cand_v[w].append(v.astype(np.float32))
                 resid[w].append(k.resid)
-                phase[w].append(turning_phase(effective_omega(k)))
+                phase[w].append(turning_phase(k))
             truth.append(tp)
             rec.append(str(log.state[end - 1]))
             tru.append(str(log.truth.state[log.truth.index(t)]))

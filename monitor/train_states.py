@@ -129,12 +129,22 @@ def _truth_at(truth, t: np.ndarray) -> np.ndarray:
     return np.where(np.abs(tt[i - 1] - t) <= np.abs(tt[i] - t), i - 1, i)
 
 
+#: Telemetry a vehicle may not send, for robustness runs: sample fields set to NaN.
+DEGRADE_FIELDS = {
+    "attitude": ("roll_rad", "pitch_rad", "yaw_rad"),
+    "pressure": ("press_hpa",),
+    "velocity": ("vn_m_s", "ve_m_s", "vd_m_s"),
+    "imu": ("gyro_x_rad_s", "gyro_y_rad_s", "gyro_z_rad_s", "acc_x_m_s2", "acc_y_m_s2", "acc_z_m_s2"),
+}
+
+
 def run_flight(spec, flight_no: int = 0, classifier_factory=None,
-               preprocess_options: dict | None = None) -> Updates:
+               preprocess_options: dict | None = None, degrade: tuple[str, ...] = ()) -> Updates:
     """All updates of one simulated flight through the service's path.
 
     With ``classifier_factory`` (called once per vehicle) its ``classify`` runs at every
-    update too and ``Updates.predicted`` holds its answers (evaluation).
+    update too and ``Updates.predicted`` holds its answers (evaluation). ``degrade`` names
+    ``DEGRADE_FIELDS`` groups removed from every sample (as if never sent).
     """
     from .convert import samples_from_mavlink
     from .sim import simulate
@@ -144,7 +154,10 @@ def run_flight(spec, flight_no: int = 0, classifier_factory=None,
     vehicles: dict[int, dict] = {}
     rec_x, rec_t, rec_id, rec_pred = [], [], [], []
     counts: dict[str, int] = {}
+    blank = {f: math.nan for g in degrade for f in DEGRADE_FIELDS[g]}
     for sample in samples_from_mavlink(stream, counts):
+        if blank:
+            sample = replace(sample, **blank)
         v = vehicles.get(sample.vehicle_id)
         if v is None:
             v = vehicles[sample.vehicle_id] = dict(
@@ -199,20 +212,21 @@ def run_flight(spec, flight_no: int = 0, classifier_factory=None,
 
 
 def _run_flight_args(args):
-    spec, k, model_path, options = args
+    spec, k, model_path, options, degrade = args
     factory = None
     if model_path is not None:
         from plugins.dagsvm import DagSvmClassifier
 
         def factory():
             return DagSvmClassifier(model=model_path, **options)
-    return run_flight(spec, k, factory)
+    return run_flight(spec, k, factory, degrade=degrade)
 
 
 def run_flights(specs, jobs: int = 1, model_path: str | None = None,
-                classifier_options: dict | None = None, progress=None) -> Updates:
+                classifier_options: dict | None = None, progress=None,
+                degrade: tuple[str, ...] = ()) -> Updates:
     """``run_flight`` over many specs, on ``jobs`` processes (niced by the caller)."""
-    work = [(s, k, model_path, classifier_options or {}) for k, s in enumerate(specs)]
+    work = [(s, k, model_path, classifier_options or {}, tuple(degrade)) for k, s in enumerate(specs)]
     parts = []
     if jobs <= 1:
         for w in work:

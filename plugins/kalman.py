@@ -39,6 +39,9 @@ _VEL = slice(COL["ve_m_s"], COL["vu_m_s"] + 1)
 _POS = slice(COL["e_m"], COL["u_m"] + 1)
 _REPAIRED = COL["repaired"]
 
+#: The "recent" turn rate of ``Kinematics`` is fitted over this many newest seconds.
+RECENT_OMEGA_S = 1.0
+
 #: Margin for comparing UNIX times (float64 resolves ~2e-7 s at 1.7e9 s).
 TIME_EPS_S = 1e-5
 
@@ -398,6 +401,7 @@ class Kinematics:
     resid: float
     dt: float
     omega_se: float = 0.0  # standard error of omega (rad/s) from the heading fit's residuals
+    omega_recent: float = 0.0  # turn rate over the newest RECENT_OMEGA_S only (responsive, noisier)
 
 
 def local_slope_velocity(t: np.ndarray, pos: np.ndarray, half_window: int = 4) -> np.ndarray:
@@ -489,7 +493,7 @@ def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_veloci
     sp_series = np.hypot(vels[:, 0], vels[:, 1])
     sp = float(math.hypot(v[0], v[1]))
     wmax = math.radians(max_turn_rate_deg_s)
-    omega = omega_dot = a_long = omega_se = 0.0
+    omega = omega_dot = a_long = omega_se = omega_recent = 0.0
     theta = math.atan2(v[1], v[0])
     use = keep & (sp_series > 1.0)
     if sp > 1.0 and use.sum() >= 4:
@@ -509,6 +513,12 @@ def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_veloci
             n_eff = max(3.0, min(len(tu), (tu[-1] - tu[0]) / 0.5 + 1))
             omega_se = math.sqrt(float(np.sum(w2 * r * r)) / float(np.sum(w2)) / max(n_eff - 2, 1)
                                  * float(np.sum(w2)) / sxx)
+        recent = tu >= -RECENT_OMEGA_S
+        if recent.sum() >= 3:
+            omega_recent = float(np.clip(weighted_polyfit(tu[recent], heading[recent], w2[recent], 1)[1],
+                                         -wmax, wmax))
+        else:
+            omega_recent = omega
         if with_rates and use.sum() >= 12:
             hc2 = weighted_polyfit(tu, heading, w2, 2)
             omega_dot = float(np.clip(2.0 * hc2[2], -0.2, 0.2))
@@ -516,7 +526,8 @@ def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_veloci
             sc = weighted_polyfit(tu, sp_series[use], np.ones(len(tu)), 1)
             a_long = float(sc[1])
     turned = turning_episode(track, omega, turn_window_s) if abs(omega) > math.radians(2.0) else 0.0
-    return Kinematics(p0, v, acc, sp, theta, omega, a_long, omega_dot, turned, resid, dt, omega_se)
+    return Kinematics(p0, v, acc, sp, theta, omega, a_long, omega_dot, turned, resid, dt, omega_se,
+                      omega_recent)
 
 
 def turning_episode(track: Track, omega: float, window_s: float = 40.0,

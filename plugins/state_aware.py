@@ -20,7 +20,8 @@ The recognised state chooses the models' parameters and weights them:
   (a fading turn rate whose integral is that angle; the orbit left along its tangent).
   The expected remaining turn is a table learnt from the total turns of the training
   flights' turn and circle manoeuvres (``remaining_table``); the recognised state picks
-  the circle's table or the turn's.
+  the circle's table or the turn's; ``ct_recent``: the turn rate of the newest second
+  only held (it sees a turn begin or end first, with more noise).
 * Vertical candidates: ``vz`` (the current vertical speed held), ``vz_fade`` (fading
   with ``fade_s``), ``hold`` (level off now).
 * Centre at horizon h: ``Σ_m w_h[state, phase, h, m] c_m(h)`` and likewise vertically,
@@ -50,7 +51,7 @@ from monitor.track import Track
 from plugins.bpnet import DEFAULT_MODEL_PATH, load_predictor_models
 from plugins.kalman import Kinematics, arc_displacements, estimate_kinematics, track_velocities
 
-H_MODELS = ("cv", "ct", "ct_fade", "orbit", "ct_rest", "orbit_rest")
+H_MODELS = ("cv", "ct", "ct_fade", "orbit", "ct_rest", "orbit_rest", "ct_recent")
 V_MODELS = ("vz", "vz_fade", "hold")
 WEIGHT_KEYS = FLIGHT_STATES + ("any",)
 #: Horizons the weight tables are given at; other horizons are interpolated.
@@ -218,9 +219,10 @@ def effective_omega(k: Kinematics) -> float:
     return k.omega * k.omega ** 2 / (k.omega ** 2 + (2.0 * k.omega_se) ** 2 + 1e-12)
 
 
-def turning_phase(omega: float) -> int:
-    """0 straight, 1 turning: |ω| against ``TURNING_RATE_DEG_S`` (the level definition)."""
-    return int(abs(omega) >= math.radians(TURNING_RATE_DEG_S))
+def turning_phase(k: Kinematics) -> int:
+    """0 straight, 1 turning: the window's turn rate, shrunk by its uncertainty
+    (``effective_omega``), against ``TURNING_RATE_DEG_S`` (the level definition)."""
+    return int(abs(effective_omega(k)) >= math.radians(TURNING_RATE_DEG_S))
 
 
 def expected_remaining_deg(turned_deg: float, table: np.ndarray) -> float:
@@ -260,7 +262,8 @@ def candidates(track: Track, k: Kinematics, taus: np.ndarray, fade_s: float = 4.
         ct_rest = cv
     orbits = orbit_path(track, k, taus, math.radians(orbit_min_turn_deg), exit_after_rad=to_come)
     orbit, orbit_rest = orbits if orbits is not None else (ct, ct_rest)
-    horiz = np.stack([cv, ct, ct_fade, orbit, ct_rest, orbit_rest])
+    ct_recent = k.p0[0:2] + arc_displacements(v_h, k.omega_recent, taus)
+    horiz = np.stack([cv, ct, ct_fade, orbit, ct_rest, orbit_rest, ct_recent])
     u0, vz = k.p0[2], k.v[2]
     vert = np.stack([u0 + vz * taus, u0 + vz * fade_integral(taus, fade_s), np.full(len(taus), u0)])
     return horiz, vert
@@ -349,7 +352,7 @@ class StateAwarePredictor:
         key = self.key(state)
         k = self.kinematics(track, state)
         horiz, vert = candidates(track, k, hs, self.fade_s, self.orbit_min_turn_deg, state, self.remaining)
-        w_h, w_v, rms = self._weights_at(key, turning_phase(effective_omega(k)), hs)
+        w_h, w_v, rms = self._weights_at(key, turning_phase(k), hs)
         centres = combine(horiz, vert, w_h, w_v)
         sigma = np.hypot(rms, k.resid)
         return PredictedPath(hs, centres, sigma)

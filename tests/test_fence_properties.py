@@ -65,7 +65,7 @@ def test_containment_and_distance_agree_with_shapely(xy, frame, kind, data):
         assert abs(abs(c) - d) < 1e-6 * max(1.0, d)
         if d > SLACK:
             inside = poly.contains(pt)
-            assert (c <= EDGE_TOLERANCE_M) == (inside if kind == "exclusion" else not inside), (repr(xy.tolist()), repr(p.tolist()), frame)
+            assert (c <= EDGE_TOLERANCE_M) == (inside if kind == "exclusion" else not inside)
 
 
 def _transform(xy: np.ndarray, angle: float, shift: np.ndarray) -> np.ndarray:
@@ -87,7 +87,8 @@ def test_verdicts_unchanged_when_the_scene_is_translated_or_rotated(xy, data, an
     shift = np.array([shift_e, shift_n])
 
     def verdict(fr: LocalFrame, poly_xy: np.ndarray, p: np.ndarray, c: np.ndarray):
-        scene = project([fence_on(fr, poly_xy, kind), circle_fence("c", "exclusion", *_geo(fr, poly_xy[0]), 40.0)], fr)
+        mast = circle_fence("c", "exclusion", *_geo(fr, poly_xy[0]), 40.0)
+        scene = project([fence_on(fr, poly_xy, kind), mast], fr)
         a = assess(scene, p, H, c, radii, margin_m=2.0)
         cl = scene.clearance(np.vstack([p, c]))
         return a, cl
@@ -195,7 +196,8 @@ def test_concave_polygon_ray_along_an_edge():
     fence = fence_on(frame, u, "exclusion")
     for e, n in [(-5, 10), (15, 10.0001), (15, 20), (25, 10), (35, 30), (5, 30 - 1e-4), (25, 0.5)]:
         inside = poly.contains(Point(e, n))
-        assert violates(fence, frame, np.array([[e, n, 0.0]]))[0] == (inside or poly.exterior.distance(Point(e, n)) < 1e-6)
+        on_edge = poly.exterior.distance(Point(e, n)) < 1e-6
+        assert violates(fence, frame, np.array([[e, n, 0.0]]))[0] == (inside or on_edge)
 
 
 @settings(max_examples=25)

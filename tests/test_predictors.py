@@ -310,6 +310,8 @@ def test_predictions_for_the_first_half_do_not_change_when_the_log_is_cut():
     samples = list(samples_from_mavlink(messages))
     cfg = config_mod.replace(config_mod.load(None), pipeline={"predictor": "default"})
     names = ["kf_cv", "kf_ca", "imm", "coordinated_turn", "adams"]
+    if DEFAULT_MODEL_PATH.is_file():
+        names.append("bpnet")
     full = _replay(samples, names, cfg)
     half = _replay(samples[: len(samples) // 2], names, cfg)
     assert len(half) > 50

@@ -323,3 +323,23 @@ def test_bad_options():
         StreamingPreprocessor(grid_step_s=0.0)
     with pytest.raises(ConfigError):
         StreamingPreprocessor(max_gap_s=0.05)
+
+
+def test_overlapping_glitches_that_outlast_reacquire_are_undone():
+    # Two glitches back to back (20 m then 50 m, 3.3 s together): the filter re-acquires
+    # onto the second after reacquire_s, then returns to the true track at once.
+    samples, truth = flight(glitch=(12.0, 1.5, 20.0))
+    out = []
+    for s in samples:
+        dt = s.t_s - T0
+        if 13.3 <= dt < 15.3:
+            e, n, u = FRAME.to_enu(s.lat_deg, s.lon_deg, s.alt_m)
+            lat, lon, alt = FRAME.to_geodetic(e + 50.0 - (20.0 if dt < 13.5 else 0.0), n, u)
+            s = TelemetrySample(**{**{f: getattr(s, f) for f in s.__slots__},
+                                   "lat_deg": float(lat), "lon_deg": float(lon)})
+        out.append(s)
+    pre, track, rejected = run(out)
+    assert pre.counts["reacquired"] == 2
+    assert all(t - T0 < 15.3 + 1e-6 for t, _ in rejected)  # nothing good refused after it
+    horiz, _ = errors(track, truth)
+    assert np.all(horiz[track.t - T0 > 16.0] < 4.0)

@@ -53,3 +53,112 @@ def test_vehicle_lost_and_back_continues_its_flight(tmp_path, udp_port):
     con = sqlite3.connect(db)
     flights = con.execute("SELECT vehicle_id, count(*) FROM flights GROUP BY vehicle_id").fetchall()
     assert sorted(flights) == [(1, 1), (2, 1)]  # the same flight continues
+
+
+def _fly(udp_port: int, seconds: float, vehicles: int = 2, seed: int = 4) -> None:
+    send_udp(SimSpec(vehicles=vehicles, seed=seed, duration_s=seconds), "127.0.0.1", udp_port, speed=1.0)
+
+
+def test_full_database_never_stops_publishing(tmp_path, udp_port):
+    zport, db = free_port(2), str(tmp_path / "full.db")
+    cfg = tmp_path / "small.toml"
+    cfg.write_text("[database]\nmax_size_mb = 0.15\nflush_interval_s = 0.2\n")
+    report = tmp_path / "report.json"
+    proc = start_service(udp_port, zport, db, "--config", str(cfg), "--report", str(report))
+    session = wait_listening(proc, zport)
+    preds = Collector()
+    sub = session.declare_subscriber("uavmon/vehicle/*/prediction", preds)
+    time.sleep(0.5)
+    _fly(udp_port, 12.0)
+    code, _, out = stop_service(proc)
+    sub.undeclare()
+    session.close()
+    assert code == 0, out
+    figures = json.loads(report.read_text())
+    assert figures["store"]["errors"] > 0 or figures["store"]["dropped"] > 0, figures["store"]
+    con = sqlite3.connect(db)
+    stored = con.execute("SELECT count(*) FROM predictions WHERE horizon_s = 5.0").fetchone()[0]
+    published = len(preds.of("prediction"))
+    # The database filled up and lost rows; publishing went on for every update regardless.
+    assert stored < 0.9 * published and published > 150, (stored, published)
+    assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+
+
+def test_sigkill_mid_flight_leaves_a_sound_database(tmp_path, udp_port):
+    zport, db = free_port(2), str(tmp_path / "killed.db")
+    proc = start_service(udp_port, zport, db)
+    session = wait_listening(proc, zport)
+    session.close()
+    _fly(udp_port, 6.0)
+    proc.kill()
+    proc.wait(timeout=10)
+    con = sqlite3.connect(db)
+    assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    rows = con.execute("SELECT count(*) FROM telemetry").fetchone()[0]
+    # At most the last batch (flush_interval_s = 0.5 s ≈ 10 updates per vehicle) is lost.
+    assert rows >= 2 * 10 * (6.0 - 1.5) - 2 * 10, rows
+
+
+def test_long_reader_does_not_stall_the_service(tmp_path, udp_port):
+    zport, db = free_port(2), str(tmp_path / "read.db")
+    proc = start_service(udp_port, zport, db)
+    session = wait_listening(proc, zport)
+    preds = Collector()
+    sub = session.declare_subscriber("uavmon/vehicle/*/prediction", preds)
+    time.sleep(1.0)
+    reader = sqlite3.connect(db, isolation_level=None)
+    reader.execute("BEGIN")
+    reader.execute("SELECT count(*) FROM telemetry").fetchone()  # holds a read snapshot
+    _fly(udp_port, 8.0)
+    reader.execute("COMMIT")
+    code, _, out = stop_service(proc)
+    sub.undeclare()
+    session.close()
+    assert code == 0, out
+    published = {(p["vehicle_id"], round(p["t"], 6)) for p in preds.of("prediction")}
+    con = sqlite3.connect(db)
+    stored = {(v, round(t, 6)) for v, t in con.execute(
+        "SELECT vehicle_id, t FROM predictions WHERE horizon_s = 5.0")}
+    assert len(published) > 100 and published <= stored
+
+
+def test_a_stalled_pipeline_drops_counted_per_vehicle_and_recovers(tmp_path, udp_port):
+    import asyncio
+    import threading
+
+    import psutil
+
+    from monitor import config as config_mod
+    from monitor.run_cli import serve
+
+    cfg = config_mod.replace(
+        config_mod.load(None),
+        service={"mavlink": (f"udpin://127.0.0.1:{udp_port}",), "queue_size": 16},
+        zenoh={"listen": (f"tcp/127.0.0.1:{free_port(2)}",)},
+        database={"path": str(tmp_path / "stall.db")})
+    holder: dict = {}
+    rss: list[int] = []
+
+    async def scenario():
+        task = asyncio.create_task(serve(cfg, None, lambda s: holder.setdefault("s", s)))
+        while "s" not in holder or not holder["s"].started.is_set():
+            await asyncio.sleep(0.05)
+        service = holder["s"]
+        sender = threading.Thread(target=_fly, args=(udp_port, 14.0, 3))
+        sender.start()
+        await asyncio.sleep(4.0)
+        rss.append(psutil.Process().memory_info().rss)
+        before = service.processed
+        time.sleep(3.0)  # a stage that stalls the event loop: MAVSDK keeps delivering
+        await asyncio.sleep(4.0)
+        rss.append(psutil.Process().memory_info().rss)
+        assert service.processed > before + 3 * 10 * 2, "did not recover after the stall"
+        await asyncio.to_thread(sender.join)
+        service.stop()
+        await task
+        return service.report()
+
+    report = asyncio.run(scenario())
+    drops = {int(vid): counts.get("inbox_dropped", 0) for vid, counts in report["per_vehicle"].items()}
+    assert sorted(drops) == [1, 2, 3] and all(n > 0 for n in drops.values()), drops
+    assert rss[1] - rss[0] < 40 * 2**20, (rss[1] - rss[0]) / 2**20  # bounded inboxes: no build-up

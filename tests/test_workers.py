@@ -19,7 +19,8 @@ import zenoh
 import monitor.config as config_mod
 from monitor.bus import default_worker_id
 
-from .zenoh_util import ROOT, Inbox, MavlinkFeed, Proc, Router, free_udp_port, open_client, write_circle_fence
+from .zenoh_util import (ROOT, Inbox, MavlinkFeed, Proc, Router, free_udp_port, liveliness_tokens,
+                         open_client, write_circle_fence)
 
 pytestmark = pytest.mark.integration
 
@@ -62,7 +63,8 @@ def test_two_workers_share_one_router_as_one_fleet(tmp_path):
     fence = write_circle_fence(tmp_path / "fence.geojson")
     ports = {"a": free_udp_port(), "b": free_udp_port()}
     fleets = {"a": (1, 2), "b": (11, 12)}
-    workers = {w: Proc("run", "--mavlink", f"udpin://127.0.0.1:{ports[w]}", "--zenoh-connect", router.endpoint,
+    workers = {w: Proc("run", "--mavlink", f"udpin://127.0.0.1:{ports[w]}",
+                       "--zenoh-connect", router.endpoint,
                        "--db", str(tmp_path / f"worker-{w}.db"), "--geofence", str(fence))
                for w in ("a", "b")}
     consumer = Proc("alerts", "--connect", router.endpoint, "--follow", "--json", "--workers")
@@ -84,12 +86,12 @@ def test_two_workers_share_one_router_as_one_fleet(tmp_path):
         latest = {json.loads(bytes(r.ok.payload.to_bytes()))["vehicle_id"]
                   for r in session.get("uavmon/vehicle/*/latest", timeout=5.0) if r.ok}
         assert latest == everyone
-        present = [str(r.ok.key_expr) for r in session.liveliness().get("uavmon/worker/*", timeout=3.0) if r.ok]
-        assert sorted(present) == sorted(token.values())
+        assert liveliness_tokens(session, "uavmon/worker/*", list(token.values())) == sorted(token.values())
         for vid in everyone:  # breach alerts of both workers reach the one consumer
             assert consumer.wait_for(f'"vehicle_id": {vid}', 15), consumer.output()
         for w in ("a", "b"):
-            assert consumer.wait_for(json.dumps({"worker": token[w].rsplit("/", 1)[-1], "status": "online"}), 5)
+            online = json.dumps({"worker": token[w].rsplit("/", 1)[-1], "status": "online"})
+            assert consumer.wait_for(online, 5), consumer.output()
 
         # Worker a stops: its token vanishes, worker b's stays, b's vehicles keep coming.
         feeds["a"].stop()
@@ -100,8 +102,7 @@ def test_two_workers_share_one_router_as_one_fleet(tmp_path):
         n = len(telemetry.items)
         assert telemetry.wait(lambda i: {p.get("vehicle_id") for p in i.payloads("/telemetry")[n:]
                                          if isinstance(p, dict)} >= {11, 12}, 5)
-        present = [str(r.ok.key_expr) for r in session.liveliness().get("uavmon/worker/*", timeout=3.0) if r.ok]
-        assert present == [token["b"]]
+        assert liveliness_tokens(session, "uavmon/worker/*", [token["b"]]) == [token["b"]]
         offline = json.dumps({"worker": token["a"].rsplit("/", 1)[-1], "status": "offline"})
         assert consumer.wait_for(offline, 5), consumer.output()
         print(f"\ntwo workers, one router: vehicles {sorted(everyone)} under uavmon/vehicle/**, "

@@ -26,7 +26,8 @@ from monitor.bus import Bus
 from monitor.config import ZenohConfig
 
 from .zenoh_util import (DEPLOY_ZENOH, Inbox, MavlinkFeed, Proc, Router, client_config, free_udp_port,
-                         make_certs, open_client, write_circle_fence, write_config)
+                         liveliness_tokens, make_certs, open_client, write_circle_fence,
+                         write_config)
 
 pytestmark = pytest.mark.integration
 
@@ -222,7 +223,7 @@ def test_acl_consumer_cannot_forge_and_the_service_still_works(pki, acl_router, 
         time.sleep(2.0)
         latest = [json.loads(bytes(r.ok.payload.to_bytes()))
                   for r in late.get("uavmon/vehicle/*/latest", timeout=5.0) if r.ok]
-        tokens = [str(r.ok.key_expr) for r in late.liveliness().get("uavmon/worker/*", timeout=3.0) if r.ok]
+        tokens = liveliness_tokens(late, "uavmon/worker/*", ["uavmon/worker/acl-worker"])
         late_sub.undeclare()
         late.close()
         for entity in (adv, fake_cache, fake_latest, fake_token, fake_publisher_token):
@@ -277,7 +278,8 @@ def test_service_process_behind_the_acl_router_is_followed_by_uavmon_alerts(pki,
         # Every position update keeps flowing to consumers (10 Hz per vehicle).
         n0 = len(predictions.items)
         time.sleep(2.0)
-        per_vehicle = {v: sum(1 for p in predictions.payloads()[n0:] if p.get("vehicle_id") == v) for v in (1, 2)}
+        recent = predictions.payloads()[n0:]
+        per_vehicle = {v: sum(1 for p in recent if p.get("vehicle_id") == v) for v in (1, 2)}
         assert min(per_vehicle.values()) >= 10, per_vehicle
     finally:
         psub.undeclare()

@@ -27,6 +27,8 @@ from typing import Any
 
 import zenoh
 
+from monitor.bus import RECONNECT
+
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY_ZENOH = ROOT / "deploy" / "zenoh"
 
@@ -134,8 +136,7 @@ class Router:
 def client_config(endpoint: str, config_file: str | Path | None = None,
                   overrides: dict[str, Any] | None = None) -> zenoh.Config:
     conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
-    from monitor.bus import RECONNECT  # consumers retry a lost router as the service does
-
+    # Consumers retry a lost router as the service does.
     settings = {"mode": "client", "connect/endpoints": [endpoint], "connect/retry": RECONNECT,
                 "scouting/multicast/enabled": False, **(overrides or {})}
     for key, value in settings.items():
@@ -154,6 +155,18 @@ def open_client(endpoint: str, config_file: str | Path | None = None,
             if time.monotonic() > deadline:
                 raise
             time.sleep(0.2)
+
+
+def liveliness_tokens(session: zenoh.Session, key: str, expected: list[str],
+                      timeout_s: float = 5.0) -> list[str]:
+    """The tokens a liveliness query on ``key`` returns, sorted; asked again while they differ
+    from ``expected`` (a query can come back empty while the router is still settling)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        present = sorted(str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=2.0) if r.ok)
+        if present == sorted(expected) or time.monotonic() > deadline:
+            return present
+        time.sleep(0.2)
 
 
 def write_config(path: Path, base: str | Path | None, overrides: dict[str, Any]) -> Path:
