@@ -309,10 +309,11 @@ class GeofenceMonitor:
                 pair.level = target
                 kind = "raise"
             elif pair.level > NONE:
-                if t_s - pair.last_held_t_s[pair.level] >= cfg.clear_after_s - _TIME_SLACK_S:
+                clear_after = cfg.clear_after_s - _TIME_SLACK_S
+                if t_s - pair.last_held_t_s[pair.level] >= clear_after:
                     lower = NONE
                     for level in range(pair.level - 1, 0, -1):
-                        if t_s - pair.last_held_t_s[level] < cfg.clear_after_s:
+                        if t_s - pair.last_held_t_s[level] < clear_after:
                             lower = level
                             break
                     pair.level = lower

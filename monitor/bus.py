@@ -22,9 +22,11 @@ gets alerts published while it or a router was away.
 
 Faults the bus rides out (``tests/test_zenoh_faults.py``):
 
-- **The router goes away** (client mode): Zenoh reconnects by itself; plain puts made
-  meanwhile are lost (telemetry, state, prediction, status: the next update replaces them),
-  alerts are kept in the advanced publisher's cache and recovered by the subscribers.
+- **The router goes away** (client mode): Zenoh reconnects by itself, retrying every
+  0.25 s at first and then every second (``RECONNECT``, unless the config file sets
+  ``connect/retry``); plain puts made meanwhile are lost (telemetry, state, prediction,
+  status: the next update replaces them), alerts are kept in the advanced publisher's cache
+  and recovered by the subscribers.
 - **No router at start-up** (client mode): a client session cannot be opened without a
   router, so the bus starts *offline*: a connector thread retries (``RETRY_*_S``) while
   ``publish`` keeps the latest values and queues alerts (at most ``ALERT_CACHE_SAMPLES``,

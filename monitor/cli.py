@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str] | dict[str, tuple[str, str]]] = {
     "history": ("monitor.history", "list and export flights, states and alerts of a history database"),
     "report": ("monitor.report", "write an HTML report per flight of a history database"),
     "alerts": ("monitor.alerts_cli", "follow the alert stream of a running service (or a database)"),
+    "router": ("monitor.router_cli", "a Zenoh router in this process (TLS, auth, ACL configs)"),
     "fence": {"check": ("monitor.fence_cli", "validate a geofence file and print what it holds")},
     "train": {
         "states": ("monitor.train_states", "train the flight-state classifier on simulated flights"),

@@ -47,6 +47,9 @@ class ZenohConfig:
     #: A Zenoh JSON5 config file; mode/listen/connect above are applied on top of it.
     config_file: str = ""
     prefix: str = "uavmon"
+    #: Name of this service process in its liveliness token ``{prefix}/worker/{id}``
+    #: (empty: ``{hostname}-{pid}``).
+    worker_id: str = ""
     #: Multicast scouting finds peers on the LAN; off by default so a sidecar stays local.
     scouting_multicast: bool = False
 

@@ -20,7 +20,11 @@ The three steps of §II-B, each a pure function below, chained by ``StreamingPre
    and a sample back on it restarts there at once (overlapping glitches that outlasted
    ``reacquire_s``).
    A position outlier refuses the whole sample (``TelemetryRejected("gps_jump")``); a
-   pressure or attitude outlier only blanks that channel, which is then repaired.
+   pressure or attitude outlier only blanks that channel, which is then repaired (two
+   pressure outliers in a row that agree with each other move the reference instead: the
+   odd one was the reference, e.g. a pressure held over a dropout). The reported velocity
+   is trusted while it agrees with the α-β tracker (smoothed mismatch < 3 m/s + 30 %);
+   a vehicle that sends zeros (some autopilots do) falls back to the tracker.
 2. **Repair by Newton interpolation** (``newton_divided_differences``, ``newton_eval``): a
    cubic through four accepted samples (third-order divided-difference table) evaluated on
    the grid, causally (grid points up to the newest sample only). Across a gap the nodes
@@ -337,7 +341,6 @@ class StreamingPreprocessor:
         self._grid_next = math.nan
         self._last_accept_t = -math.inf
         self._rejected_since_accept = False
-        self._streak_start = math.nan
         self._pos_window = _Window(3)
         self._press_window = _Window(1)
         self._press_rejected: tuple[float, float, float] | None = None
@@ -594,8 +597,6 @@ class StreamingPreprocessor:
             ok, resid = self._gate_position(raw, t)
             self._advance_shadow(raw, t)
             if not ok:
-                if not math.isfinite(self._streak_start):
-                    self._streak_start = t
                 if self._shadow_fits(raw):
                     # The last re-acquisition had locked onto a long glitch: the position
                     # is back on the track dead-reckoned from before it.
@@ -629,7 +630,6 @@ class StreamingPreprocessor:
             del self._times[:40], self._raw[:40]
         self._last_accept_t = t
         self._rejected_since_accept = False
-        self._streak_start = math.nan
         self._count("accepted")
         self._update_tracker(raw, dt_prev)
 

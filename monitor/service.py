@@ -95,7 +95,7 @@ class Service:
         loop = asyncio.get_running_loop()
         self._loop = loop
         try:
-            self.bus = Bus(self.cfg.zenoh)
+            self.bus = Bus(self.cfg.zenoh, self.cfg.zenoh.worker_id or None)
             if self.cfg.database.path:
                 db = self.cfg.database
                 self.writer = StoreWriter(db.path, db.batch_size, db.flush_interval_s,
@@ -275,6 +275,7 @@ class Service:
             "processed": self.processed,
             "latency_p50_ms": 1e3 * pct(0.5), "latency_p99_ms": 1e3 * pct(0.99),
             "ingest": self.ingest.report(),
+            "bus": self.bus.report() if self.bus is not None else {},
             "per_vehicle": {k: self._summary(v) for k, v in self.vehicles.items()},
             "store": {"dropped": getattr(self.writer, "dropped", 0),
                       "errors": getattr(self.writer, "errors", 0)} if self.writer else {},
