@@ -76,7 +76,8 @@ class Service:
         self.vehicles: dict[int, Vehicle] = {}
         self.flights: dict[int, int] = {}
         self.latencies_s: collections.deque = collections.deque(maxlen=LATENCY_WINDOW)
-        self.processed = 0
+        self.updates_in = 0  # position updates that reached a pipeline
+        self.processed = 0  # updates published (the rest were rejected by preprocessing)
         self.started = asyncio.Event()
         self._stop = asyncio.Event()
         # Fail on a bad plugin name or link now, with one line, rather than at the first vehicle.
@@ -197,6 +198,7 @@ class Service:
             if sample is None:
                 continue
             self._seen(v, t_s)
+            self.updates_in += 1
             result = v.pipeline.process(sample)
             if result is not None:
                 self._publish(v, result, t_s)
@@ -272,6 +274,7 @@ class Service:
         pct = (lambda q: lat[min(len(lat) - 1, int(q * len(lat)))] if lat else float("nan"))
         return {
             "vehicles": sorted(k for k, v in self.vehicles.items() if v.is_vehicle),
+            "updates_in": self.updates_in,
             "processed": self.processed,
             "latency_p50_ms": 1e3 * pct(0.5), "latency_p99_ms": 1e3 * pct(0.99),
             "ingest": self.ingest.report(),
