@@ -10,7 +10,9 @@ file, per scenario and vehicle type:
 
 * breach flights: the share of breaches preceded by an advisory or warning of the same
   episode, the lead time from the first such alert to the true entry (median, and from
-  the first warning), the delay from the true entry to the breach alert (target ≤ 1 s);
+  the first warning), the delay to the breach alert (target ≤ 1 s) from the first
+  position inside the zone that the link delivered (the simulator's dropouts can hide
+  an entry for seconds: the delay from the true entry is reported beside it);
 * near-miss and return flights: warning episodes per flight (target ≤ 1), breaches
   (target 0), advisory episodes, and the closest true approach to the zone edge.
 
@@ -114,10 +116,15 @@ def fly(sim_spec, cfg: config_mod.Config) -> list[dict]:
         gap = np.hypot(truth.e_m - ce, truth.n_m - cn) - radius
         inside = np.flatnonzero(gap <= 0.0)
         entry_t = float(truth.t_unix_s[inside[0]]) if len(inside) else None
+        # The first position inside that the link delivered intact (a dropout can hide
+        # the entry: then no monitor can know before it).
+        sent = truth.sent if truth.sent is not None else np.ones(len(gap), dtype=int)
+        seen = inside[sent[inside] == 1] if len(inside) else inside
+        seen_t = float(truth.t_unix_s[seen[0]]) if len(seen) else None
         results.append({
             "system_id": int(truth.system_id), "vehicle_type": truth.vehicle_type,
             "zone": list(sim_spec.zone), "seed": sim_spec.seed,
-            "entry_t": entry_t, "min_gap_m": float(gap.min()),
+            "entry_t": entry_t, "first_inside_received_t": seen_t, "min_gap_m": float(gap.min()),
             "episodes": _episodes(alerts.get(truth.system_id, [])),
             "rejected": dict(pipes[truth.system_id].summary) if truth.system_id in pipes else {},
         })
@@ -129,7 +136,7 @@ def score_breach(flight: dict) -> dict:
     """Lead and delay of one breach flight (None where it does not apply)."""
     entry = flight["entry_t"]
     out = {"entered": entry is not None, "breach_alert": False, "preceded": False,
-           "lead_s": None, "warning_lead_s": None, "delay_s": None}
+           "lead_s": None, "warning_lead_s": None, "delay_s": None, "delay_from_entry_s": None}
     if entry is None:
         return out
     # The episode that carried the breach nearest the true entry.
@@ -144,7 +151,9 @@ def score_breach(flight: dict) -> dict:
     ep = best[1]
     t_breach = ep["first"]["breach"]
     out["breach_alert"] = True
-    out["delay_s"] = t_breach - entry
+    out["delay_from_entry_s"] = t_breach - entry
+    seen = flight["first_inside_received_t"]
+    out["delay_s"] = t_breach - (seen if seen is not None else entry)
     early = [ep["first"][lv] for lv in ("advisory", "warning") if lv in ep["first"]]
     early = [t for t in early if t < t_breach]
     if early:
@@ -177,6 +186,7 @@ def summarise(scenario: str, flights: list[dict]) -> dict:
         leads = [s["lead_s"] for s in entered if s["lead_s"] is not None]
         wleads = [s["warning_lead_s"] for s in entered if s["warning_lead_s"] is not None]
         delays = [s["delay_s"] for s in entered if s["delay_s"] is not None]
+        raw = [s["delay_from_entry_s"] for s in entered if s["delay_from_entry_s"] is not None]
         return {
             "flights": len(flights), "entered": len(entered),
             "breach_alerts": sum(s["breach_alert"] for s in entered),
@@ -185,6 +195,7 @@ def summarise(scenario: str, flights: list[dict]) -> dict:
             "median_lead_s": _median(leads), "min_lead_s": min(leads) if leads else None,
             "median_warning_lead_s": _median(wleads),
             "median_delay_s": _median(delays), "max_delay_s": max(delays) if delays else None,
+            "max_delay_from_entry_s": max(raw) if raw else None,
             "flights_detail": scores,
         }
     scores = [score_miss(f) for f in flights]
@@ -253,16 +264,19 @@ def run(args: argparse.Namespace) -> int:
     res = report["results"]
     if "breach" in res:
         print(f"\nbreach flights: {'type':11s} {'n':>3s} {'entered':>7s} {'alerted':>7s} {'preceded':>8s} "
-              f"{'lead med':>8s} {'lead min':>8s} {'warn lead':>9s} {'delay med':>9s} {'delay max':>9s}")
+              f"{'lead med':>8s} {'lead min':>8s} {'warn lead':>9s} {'delay med':>9s} {'delay max':>9s} "
+              f"{'max from entry':>14s}")
         for vtype, r in res["breach"].items():
             share = None if r["preceded_share"] is None else 100 * r["preceded_share"]
             print(f"               {vtype:11s} {r['flights']:3d} {r['entered']:7d} {r['breach_alerts']:7d} "
                   f"{r['preceded']:4d} ({_fmt(share, '.0f')}%)"
                   f" {_fmt(r['median_lead_s']):>7s}s {_fmt(r['min_lead_s']):>7s}s"
                   f" {_fmt(r['median_warning_lead_s']):>8s}s"
-                  f" {_fmt(r['median_delay_s'], '.2f'):>8s}s {_fmt(r['max_delay_s'], '.2f'):>8s}s")
+                  f" {_fmt(r['median_delay_s'], '.2f'):>8s}s {_fmt(r['max_delay_s'], '.2f'):>8s}s"
+                  f" {_fmt(r['max_delay_from_entry_s'], '.2f'):>13s}s")
         print(f"               targets: every breach preceded, median lead >= {LEAD_TARGET_S:g} s, "
-              f"delay <= {DELAY_TARGET_S:g} s")
+              f"delay <= {DELAY_TARGET_S:g} s (from the first position inside the link delivered;\n"
+              f"               'max from entry' also counts telemetry dropouts that hid the entry)")
     for scenario in ("nearmiss", "return"):
         if scenario not in res:
             continue

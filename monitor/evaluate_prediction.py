@@ -173,6 +173,7 @@ class Records:
     vehicle: list = field(default_factory=list)
     vehicle_type: list = field(default_factory=list)
     rate_hz: list = field(default_factory=list)
+    grid_step_s: list = field(default_factory=list)
     state: list = field(default_factory=list)  # recognised
     truth_state: list = field(default_factory=list)
     seg_t_s: list = field(default_factory=list)
@@ -187,6 +188,7 @@ class Records:
         out: dict[str, Any] = {
             "t": np.asarray(self.t), "vehicle": np.asarray(self.vehicle),
             "vehicle_type": np.asarray(self.vehicle_type), "rate_hz": np.asarray(self.rate_hz),
+            "grid_step_s": np.asarray(self.grid_step_s),
             "state": np.asarray(self.state), "truth_state": np.asarray(self.truth_state),
             "seg_t_s": np.asarray(self.seg_t_s), "truth": np.asarray(self.truth).reshape(-1, len(self.horizons_s), 3),
             "now": np.asarray(self.now).reshape(-1, 3), "flight": np.asarray(self.flight),
@@ -230,7 +232,6 @@ def collect(flights: Iterable[tuple[Any, tuple]], variants: tuple[str, ...], str
     runs the ``default`` predictor; the others are asked on the same track and state.
     """
     from .config import DEFAULT_HORIZONS_S
-    from .pipeline import VehiclePipeline
 
     hs = np.asarray(DEFAULT_HORIZONS_S, dtype=float)
     rec = Records(hs, variants)
@@ -253,6 +254,7 @@ def collect(flights: Iterable[tuple[Any, tuple]], variants: tuple[str, ...], str
 
 
 def _collect_flights(flights, variants, stride_s, probability, calibration, progress, model_path, cfg, rec, hs):
+    from .envelope import grid_step_s
     from .pipeline import VehiclePipeline
 
     for fi, (spec, (messages, truths)) in enumerate(flights):
@@ -279,6 +281,7 @@ def _collect_flights(flights, variants, stride_s, probability, calibration, prog
             rec.vehicle.append(ctx.vehicle_id)
             rec.vehicle_type.append(ctx.truth.vehicle_type)
             rec.rate_hz.append(ctx.rate_hz)
+            rec.grid_step_s.append(grid_step_s(track))
             rec.state.append(res.state.state)
             rec.truth_state.append(str(ctx.truth.state[j]))
             rec.seg_t_s.append(float(ctx.truth.seg_t_s[j]))
@@ -544,7 +547,7 @@ def evaluate_db(db: str, truth_path: str) -> dict[str, Any]:
                 acc["s"].append(p["state"][sel])
         for m, acc in per_model.items():
             h, d, r = (np.concatenate(acc[k]) for k in ("h", "d", "r"))
-            ts, s = np.concatenate(acc["ts"]), np.concatenate(acc["s"])
+            ts = np.concatenate(acc["ts"])
             rows = {}
             for hv in np.unique(h):
                 sel = h == hv

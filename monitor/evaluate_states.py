@@ -21,6 +21,8 @@ Sets:
      (``seg_turned_deg < 180``), "turn" and "circle" are both right (until the heading
      has turned half a revolution they are the same manoeuvre so far).
 
+* ``--degrade attitude,pressure,velocity,imu,yaw``: the test flights with that telemetry
+  removed (or the yaw held), for robustness to vehicles that send less;
 * ``--db FILE --truth LOG.tlog`` (or the ``.truth.csv``): the ``states`` table of a history
   database (``vehicle_id`` = MAVLink system id, ``t`` UNIX s) scored against the simulator
   truth with the same two rules, matched by vehicle and nearest truth time (within 0.6 s).
@@ -48,7 +50,7 @@ from .messages import FLIGHT_STATES
 
 ALPHA = 0.7
 DEFAULT_SKIP_S = 6.0
-DEFAULT_TEST_FLIGHTS = 12
+DEFAULT_TEST_FLIGHTS = 16
 DEFAULT_TEST_SEED = 77
 
 #: Paper Table III (per state in FLIGHT_STATES order): precision, recall, F1 (%).
@@ -257,7 +259,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hysteresis-updates", type=int, default=3)
     parser.add_argument("--degrade", default="",
                         help="telemetry removed from the test flights, comma-separated: "
-                             "attitude, pressure, velocity, imu (robustness)")
+                             "attitude, pressure, velocity, imu, yaw (robustness)")
     parser.add_argument("--db", default="", help="history database whose states table is scored")
     parser.add_argument("--truth", default="", help="simulator .tlog or .truth.csv for --db")
     parser.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1))

@@ -17,7 +17,8 @@ noise by 1/T and make the features depend on the telemetry rate):
  4    v_h_m_s              horizontal speed, first differences (3) over L steps
  5    v_z_m_s              vertical speed, first difference (3) of the fused altitude
  6    course_rate_deg_s    \\|rate of the direction of the (3) velocity\\| (heading *rate*)
- 7    roll_abs_deg         \\|roll\\| (ATTITUDE; formula (4) integrating the gyro without it)
+ 7    roll_abs_deg         \\|roll\\| (ATTITUDE; formula (4) integrating the gyro without it,
+                           roll and pitch leaking to level with τ = 10 s)
  8    pitch_deg            pitch (same sources)
  9    yaw_rate_deg_s       \\|rate of the attitude yaw\\| (never the yaw itself)
 10    a_along_m_s2         second differences (5) projected on the velocity
@@ -76,6 +77,8 @@ TURN_BASELINE_S = 4.0
 TURN_BRIDGE_S = 10.0
 TURNED_CAP_DEG = 400.0
 G_M_S2 = 9.80665
+#: Roll/pitch integrated from the gyro (formula (4), no ATTITUDE) leak to level with this τ.
+GYRO_LEAK_TAU_S = 10.0
 
 SIGNALS: tuple[str, ...] = (
     "x_along_m", "y_cross_m", "z_rel_m",
@@ -310,15 +313,19 @@ class FeatureExtractor:
 
     def _attitude(self, row: np.ndarray, step_s: float) -> np.ndarray:
         """Row with its missing attitude filled by formula (4), integrating the gyro from
-        the last known attitude (zero when none was ever seen)."""
+        the last known attitude (zero when none was ever seen). Roll and pitch leak back
+        towards level with ``GYRO_LEAK_TAU_S``: without an accelerometer correction a pure
+        sum of noisy rates drifts without bound (only their changes are informative)."""
         row = row.copy()
         gyro = row[COL["gyro_x_rad_s"]:COL["gyro_z_rad_s"] + 1]
         if self._att_est is None:
             self._att_est = np.zeros(3)
-        self._att_est = np.asarray(self._att_est, dtype=float)
+        est = np.asarray(self._att_est, dtype=float)
         if np.all(np.isfinite(gyro)):
-            self._att_est = integrate_gyro(self._att_est, gyro[None, :], step_s)[0]
-        row[COL["roll_rad"]:COL["yaw_rad"] + 1] = self._att_est
+            est = integrate_gyro(est, gyro[None, :], step_s)[0]
+            est[:2] *= 1.0 - min(1.0, step_s / GYRO_LEAK_TAU_S)
+        self._att_est = est
+        row[COL["roll_rad"]:COL["yaw_rad"] + 1] = est
         return row
 
     def update(self, track: Track) -> np.ndarray | None:

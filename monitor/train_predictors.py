@@ -275,7 +275,7 @@ def sa_dataset(logs: list[FlightLog], windows: Iterable[float], stride_s: float 
                remaining: dict[str, np.ndarray] | None = None):
     """Candidates per window choice, the truth and the states at every fitting point."""
     from plugins.kalman import estimate_kinematics
-    from plugins.state_aware import WEIGHT_HORIZONS_S, candidates, effective_omega, turning_phase
+    from plugins.state_aware import WEIGHT_HORIZONS_S, candidates, turning_phase
 
     hs = np.asarray(WEIGHT_HORIZONS_S)
     windows = tuple(windows)
@@ -449,14 +449,13 @@ def tune_adams(logs: list[FlightLog], stride_s: float = 3.0) -> dict[str, dict[s
 def calibrate(flights: Iterable, variants: tuple[str, ...], classifier: str | None, probability: float = 0.95,
               stride_s: float = 0.5, progress: bool = False, model_path: str = ""):
     """Split-conformal tables of every variant from held-out flights (uncalibrated run)."""
-    from . import evaluate_prediction as ev
     from .envelope import CalibrationTable, dt_bucket, fit_calibration_table
 
     rec = _collect_uncalibrated(flights, variants, stride_s, classifier, probability, progress, model_path)
     arr = rec.arrays()
     hs = rec.horizons_s
     state_idx = np.array([FLIGHT_STATES.index(s) if s in FLIGHT_STATES else -1 for s in arr["state"]])
-    buckets = np.array([dt_bucket(1.0 / r if r > 0 else 0.1) for r in arr["rate_hz"]])
+    buckets = np.array([dt_bucket(dt) for dt in arr["grid_step_s"]])  # as the envelope sees it
     tables = {}
     for v in variants:
         d = np.linalg.norm(arr[f"c:{v}"] - arr["truth"], axis=2)  # (N, H)

@@ -10,7 +10,9 @@ simulator's truth state at the newest row's time (nearest truth sample).
 Flights vary everything the simulator has: multicopter and fixed-wing vehicles with their
 per-vehicle parameters drawn from the ``"train"`` ranges, telemetry rates 2–10 Hz, each
 sensor error switched on or off per flight (noise, GPS bias, glitches at 0.5–3 per
-minute, dropouts, baro drift, wind), and a share of flights with zero reported velocity.
+minute, dropouts, baro drift, wind), a share of flights with zero reported velocity, and
+shares flown without ATTITUDE, with the yaw held or without pressure
+(``TRAIN_DEGRADE_SHARE``): another fleet's sensors and attitude conventions differ.
 Test flights (``flight_specs(split="test")``) use other seeds and the ``"test"`` ranges.
 
 Label rules (training only):
@@ -26,8 +28,9 @@ Label rules (training only):
   "circle" by 180°, where only "circle" is right.
 
 Then ``per_state`` windows per state are drawn (seeded), split 80 %/20 % (stratified),
-standardised, reduced by PCA to 85 % of the variance, and the ten pairwise RBF SVMs are
-fitted with scikit-learn (``SVC(kernel="rbf")``, numeric ``gamma`` = 1/(K·var)); their
+standardised, the paper's 75 reduced by PCA to 85 % of the variance (the extension
+feature appended with ``EXTRA_WEIGHT`` × the first component's spread), and the ten
+pairwise RBF SVMs are fitted with scikit-learn (``SVC(kernel="rbf")``, numeric ``gamma`` = 1/(K·var)); their
 support vectors, dual coefficients, intercepts and gammas, a Platt sigmoid per pair fitted
 on the 20 % part, and the scaler and PCA arrays go into the model file.
 """
@@ -57,6 +60,10 @@ DEFAULT_FLIGHTS = 40
 DEFAULT_DURATION_S = 600.0
 DEFAULT_SKIP_S = WINDOW_S + 2.0
 DEFAULT_C = 10.0
+#: The extension features join the principal components with this many times the spread
+#: of the first component (1 would make them count like it; 2 sharpens the learnt turn /
+#: orbit boundary on the turned-heading axis).
+EXTRA_WEIGHT = 2.0
 VARIANCE_KEPT = 0.85
 #: Orbits are taught as "circle" from this heading change on, turns beyond it are left out.
 CIRCLE_FROM_DEG = 150.0
@@ -129,13 +136,19 @@ def _truth_at(truth, t: np.ndarray) -> np.ndarray:
     return np.where(np.abs(tt[i - 1] - t) <= np.abs(tt[i] - t), i - 1, i)
 
 
-#: Telemetry a vehicle may not send, for robustness runs: sample fields set to NaN.
+#: Telemetry a vehicle may not send (fields set to NaN), or a vehicle that holds its yaw
+#: whatever its course (``yaw``: yaw_rad 0, gyro z 0, as many multicopters fly).
 DEGRADE_FIELDS = {
     "attitude": ("roll_rad", "pitch_rad", "yaw_rad"),
     "pressure": ("press_hpa",),
     "velocity": ("vn_m_s", "ve_m_s", "vd_m_s"),
     "imu": ("gyro_x_rad_s", "gyro_y_rad_s", "gyro_z_rad_s", "acc_x_m_s2", "acc_y_m_s2", "acc_z_m_s2"),
+    "yaw": ("yaw_rad", "gyro_z_rad_s"),
 }
+#: Share of training flights flown with each degradation (the rest as simulated), so the
+#: classifier does not hinge on one sensor model: ATTITUDE missing (formula (4) instead),
+#: yaw held, pressure missing.
+TRAIN_DEGRADE_SHARE = (("attitude", 0.12), ("yaw", 0.15), ("pressure", 0.08))
 
 
 def run_flight(spec, flight_no: int = 0, classifier_factory=None,
@@ -154,7 +167,7 @@ def run_flight(spec, flight_no: int = 0, classifier_factory=None,
     vehicles: dict[int, dict] = {}
     rec_x, rec_t, rec_id, rec_pred = [], [], [], []
     counts: dict[str, int] = {}
-    blank = {f: math.nan for g in degrade for f in DEGRADE_FIELDS[g]}
+    blank = {f: (0.0 if g == "yaw" else math.nan) for g in degrade for f in DEGRADE_FIELDS[g]}
     for sample in samples_from_mavlink(stream, counts):
         if blank:
             sample = replace(sample, **blank)
@@ -222,11 +235,29 @@ def _run_flight_args(args):
     return run_flight(spec, k, factory, degrade=degrade)
 
 
+def training_degrades(n_flights: int, seed: int) -> list[tuple[str, ...]]:
+    """The degradation of each training flight (``TRAIN_DEGRADE_SHARE``), seeded."""
+    rng = np.random.default_rng([seed, 2])
+    out = []
+    for _ in range(n_flights):
+        u, acc, pick = rng.random(), 0.0, ()
+        for name, share in TRAIN_DEGRADE_SHARE:
+            acc += share
+            if u < acc:
+                pick = (name,)
+                break
+        out.append(pick)
+    return out
+
+
 def run_flights(specs, jobs: int = 1, model_path: str | None = None,
                 classifier_options: dict | None = None, progress=None,
-                degrade: tuple[str, ...] = ()) -> Updates:
-    """``run_flight`` over many specs, on ``jobs`` processes (niced by the caller)."""
-    work = [(s, k, model_path, classifier_options or {}, tuple(degrade)) for k, s in enumerate(specs)]
+                degrade: tuple[str, ...] | list[tuple[str, ...]] = ()) -> Updates:
+    """``run_flight`` over many specs, on ``jobs`` processes (niced by the caller);
+    ``degrade`` is one tuple for all flights or a list with one tuple per flight."""
+    per_flight = degrade if isinstance(degrade, list) else [tuple(degrade)] * len(specs)
+    work = [(s, k, model_path, classifier_options or {}, tuple(d))
+            for k, (s, d) in enumerate(zip(specs, per_flight))]
     parts = []
     if jobs <= 1:
         for w in work:
@@ -298,7 +329,7 @@ def _platt(f: np.ndarray, positive: np.ndarray) -> tuple[float, float]:
 
 def fit_model(X: np.ndarray, y: np.ndarray, X_cal: np.ndarray, y_cal: np.ndarray,
               seed: int, C: float = DEFAULT_C, variance: float = VARIANCE_KEPT,
-              estimators: list | None = None) -> tuple[dict, dict]:
+              estimators: list | None = None, extra_weight: float = EXTRA_WEIGHT) -> tuple[dict, dict]:
     """Scaler → PCA(variance) → ten pairwise SVCs. Returns (arrays for ``save_model``, info);
     the fitted scikit-learn ``SVC`` of each pair is appended to ``estimators`` if given."""
     from sklearn.decomposition import PCA
@@ -315,8 +346,9 @@ def fit_model(X: np.ndarray, y: np.ndarray, X_cal: np.ndarray, y_cal: np.ndarray
     Z = (X - mean) / scale
     Z_cal = (X_cal - mean) / scale
     pca = PCA(n_components=variance, svd_solver="full", random_state=seed).fit(Z[:, :n])
-    # The extension features join the components with the first component's spread.
-    extra_weights = np.full(Z.shape[1] - n, math.sqrt(float(pca.explained_variance_[0])))
+    # The extension features join the components, scaled to EXTRA_WEIGHT × the first
+    # component's spread.
+    extra_weights = np.full(Z.shape[1] - n, extra_weight * math.sqrt(float(pca.explained_variance_[0])))
     Y = np.concatenate([pca.transform(Z[:, :n]), Z[:, n:] * extra_weights], axis=1)
     Y_cal = np.concatenate([pca.transform(Z_cal[:, :n]), Z_cal[:, n:] * extra_weights], axis=1)
     k = Y.shape[1]
@@ -373,7 +405,8 @@ def training_windows(plan: TrainingPlan, jobs: int = 1, progress=None):
     """Everything ``train`` and ``evaluate`` need from the training flights:
     (updates, labels, chosen indices, train/held-out positions within chosen, availability)."""
     specs = flight_specs(plan.flights, plan.seed, "train", plan.duration_s)
-    updates = run_flights(specs, jobs=jobs, progress=progress)
+    updates = run_flights(specs, jobs=jobs, progress=progress,
+                          degrade=training_degrades(plan.flights, plan.seed))
     labels = training_labels(updates, plan.skip_s)
     chosen, available = sample_windows(labels, plan.per_state, plan.seed)
     tr, held = split_80_20(labels[chosen], plan.seed)

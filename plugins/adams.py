@@ -35,10 +35,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from monitor.envelope import regression_interval_radius  # noqa: F401  (formula (16), 1-D form)
 from monitor.protocols import PredictedPath
 from monitor.track import Track
-from plugins.kalman import fitted_velocity, local_slope_velocity, track_velocities
+from plugins.kalman import fitted_velocity, track_velocities
 
 
 @dataclass(frozen=True)

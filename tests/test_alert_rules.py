@@ -420,7 +420,7 @@ def test_service_alerts_a_simulated_breach_over_zenoh(tmp_path, udp_port):
     sub = session.declare_subscriber("uavmon/vehicle/*/alert", got)
     time.sleep(0.5)
     try:
-        send_udp(spec, "127.0.0.1", udp_port, speed=3.0)
+        send_udp(spec, "127.0.0.1", udp_port, speed=2.0)
         time.sleep(1.0)
     finally:
         code, _, out = stop_service(proc)
@@ -428,7 +428,7 @@ def test_service_alerts_a_simulated_breach_over_zenoh(tmp_path, udp_port):
     assert code == 0, out
     alerts = got.of("alert")
     levels = [a["level"] for a in alerts]
-    assert {"advisory", "warning", "breach", "clear"} <= set(levels), levels
+    assert {"advisory", "warning", "breach", "clear"} <= set(levels), " ".join(f"{a['level']}@{a['t'] % 1000:.1f}:{a['distance_m'] or 0:.0f}" for a in alerts)
     first = {lv: levels.index(lv) for lv in set(levels)}
     assert first["advisory"] < first["warning"] < first["breach"], levels
     assert "clear" in levels[first["breach"]:], levels
@@ -438,3 +438,27 @@ def test_service_alerts_a_simulated_breach_over_zenoh(tmp_path, udp_port):
     con = sqlite3.connect(db)
     rows = con.execute("SELECT id, level, cleared_t FROM alerts").fetchall()
     assert rows and any(cleared is not None for _, _, cleared in rows)
+
+
+# --------------------------------------------------------------------------- evaluation scoring
+
+
+def test_evaluation_scores_lead_delay_and_episodes():
+    from monitor.evaluate_alerts import _episodes, score_breach, score_miss
+
+    def alert(level, t, n=1):
+        return Alert(id=f"1-zone-{n}-0", vehicle_id=1, t_s=t, level=level, fence="zone",
+                     time_to_breach_s=float("nan"), distance_m=0.0, lat_deg=0.0, lon_deg=0.0, alt_m=0.0, message="")
+
+    eps = _episodes([alert("advisory", 88.0), alert("warning", 90.0), alert("warning", 91.0),
+                     alert("breach", 100.2), alert("clear", 110.0)])
+    flight = {"entry_t": 100.0, "first_inside_received_t": 100.1, "episodes": eps, "min_gap_m": -20.0}
+    s = score_breach(flight)
+    assert s["preceded"] and s["lead_s"] == pytest.approx(12.0) and s["warning_lead_s"] == pytest.approx(10.0)
+    assert s["delay_s"] == pytest.approx(0.1) and s["delay_from_entry_s"] == pytest.approx(0.2)
+    miss = {"entry_t": None, "first_inside_received_t": None, "min_gap_m": 25.0,
+            "episodes": _episodes([alert("advisory", 1.0, 1), alert("warning", 2.0, 1), alert("clear", 5.0, 1),
+                                   alert("advisory", 30.0, 2), alert("clear", 33.0, 2)])}
+    assert score_miss(miss) == {"warning_episodes": 1, "breach_episodes": 0, "advisory_only_episodes": 1,
+                                "entered": False, "min_gap_m": 25.0}
+

@@ -239,3 +239,22 @@ def test_shipped_model_loads_through_the_registry():
     assert clf.model.path == str(default_model_path())
     assert clf.model.header["command"].startswith("uavmon train states")
     assert default_model_path().stat().st_size < 2_000_000
+
+
+def test_training_command_writes_a_loadable_model(tmp_path):
+    import argparse
+
+    from monitor import train_states
+
+    parser = argparse.ArgumentParser()
+    train_states.add_arguments(parser)
+    out = tmp_path / "small.npz"
+    args = parser.parse_args(["--flights", "1", "--per-state", "40", "--duration", "180",
+                              "--jobs", "1", "--out", str(out)])
+    assert train_states.run(args) == 0
+    model = load_model(out)
+    assert model.header["command"] == (f"uavmon train states --seed 3 --per-state 40 --flights 1 "
+                                       f"--duration 180 --out {out}")
+    assert 1 <= model.n_components <= 75
+    with pytest.raises(ConfigError):
+        train_states.run(parser.parse_args(["--out", str(tmp_path / "x.pkl")]))

@@ -212,8 +212,6 @@ def test_online_factor_reaches_the_probability_on_a_vehicle_the_table_does_not_f
     track = Track(400)
     hs = np.array([1.0, 3.0, 5.0])
     hits = []
-    truth_at = {}
-    pending = []
     for i in range(6000):
         t = i * 0.1
         row = np.full(len(COLUMNS), np.nan)

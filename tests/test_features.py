@@ -180,10 +180,17 @@ def test_missing_attitude_uses_gyro_integration():
     rows = synthetic_rows(duration_s=10.0)
     rows[:, COL["roll_rad"]:COL["yaw_rad"] + 1] = np.nan
     rows[:, COL["gyro_x_rad_s"]] = 0.05
-    out = features_of_track(rows)[-1]
-    assert np.all(np.isfinite(out))
-    roll = dict(zip(FEATURE_NAMES, out))["roll_abs_deg_max"]
-    assert roll == pytest.approx(math.degrees(0.05 * 10.0), rel=0.05)
+    rows[:, COL["gyro_z_rad_s"]] = 0.1
+    out = dict(zip(FEATURE_NAMES, features_of_track(rows)[-1]))
+    assert all(np.isfinite(v) for v in out.values())
+    # Formula (4) with the leak: θ(n) = (θ(n−1) + ω·T)·(1 − T/τ), τ = 10 s, over the 100
+    # steps after the first of the 101 rows.
+    roll = 0.0
+    for _ in range(len(rows) - 1):
+        roll = (roll + 0.05 * 0.1) * (1 - 0.1 / 10.0)
+    assert out["roll_abs_deg_max"] == pytest.approx(math.degrees(roll), rel=1e-6)
+    # The yaw is integrated without a leak: its rate is the gyro's 0.1 rad/s.
+    assert out["yaw_rate_deg_s_mean"] == pytest.approx(math.degrees(0.1), rel=1e-6)
 
 
 @pytest.mark.parametrize("rate_dps, seconds, expected", [(10.0, 27.0, 270.0), (20.0, 9.0, 180.0),

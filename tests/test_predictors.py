@@ -251,7 +251,7 @@ def _write_predictor_file(tmp_path, case: str):
     elif case == "missing_array":
         del arrays["bp_turn__b2"]
     elif case == "weights_shape":
-        arrays["sa__w_h"] = arrays["sa__w_h"][:, :3]
+        arrays["sa__w_h"] = arrays["sa__w_h"][..., :3]
     npz = tmp_path / "pred.npz"
     np.savez(npz, **arrays)
     (tmp_path / "pred.json").write_text(json.dumps(header))

@@ -59,28 +59,45 @@ def run(args: argparse.Namespace) -> int:
             t1 = time.perf_counter()
             t_pre.append(t1 - t0)
             if n:
-                stage(track)
-                times.append(time.perf_counter() - t1)
+                stage(track, times)
         return np.asarray(times) * 1e6, np.asarray(t_pre) * 1e6
 
     clf = DagSvmClassifier(model=args.model)
     clf_f = DagSvmClassifier(model=args.model)
+    model = clf.model
+    dag_times: list[float] = []
+
+    def whole(track, times):
+        t0 = time.perf_counter()
+        clf.classify(track)
+        times.append(time.perf_counter() - t0)
+
+    def split(track, times):
+        t0 = time.perf_counter()
+        x = clf_f.features.update(track)
+        t1 = time.perf_counter()
+        times.append(t1 - t0)
+        if x is not None:
+            t1 = time.perf_counter()
+            model.dag(model.project(x))
+            dag_times.append(time.perf_counter() - t1)
+
     gc.disable()
     try:
-        full, pre_us = timed_pass(clf.classify)
-        feats, _ = timed_pass(clf_f.features.update)
+        full, pre_us = timed_pass(whole)
+        feats, _ = timed_pass(split)
     finally:
         gc.enable()
+    dag_us = np.asarray(dag_times) * 1e6
     skip = len(full) // 20  # the first seconds fill the window
-    full, feats = full[skip:], feats[skip:]
-    model = clf.model
+    full, feats, dag_us = full[skip:], feats[skip:], dag_us[skip:]
     print(f"classifier: {model.path} ({model.n_components} principal components + "
           f"{len(model.extra_weights)} extension, "
           f"{sum(len(p.coef) for p in model.pairs)} support vectors in 10 pairs)")
     print(f"flight: 1 {args.type}, {args.rate:g} Hz, {args.duration:g} s, seed {args.seed}")
     print(_summary("classify (features+PCA+DAG+hyst.)", full))
     print(_summary("  of which features", feats))
-    print(_summary("  of which PCA + 4 SVMs (difference)", np.maximum(full - feats, 0.0)))
+    print(_summary("  of which PCA + 4 SVMs of the DAG", dag_us))
     print(_summary("preprocess (per sample, reference)", pre_us))
     print(f"target: classify <= 200 µs per update; measured mean {full.mean():.1f} µs, "
           f"p99 {np.percentile(full, 99):.1f} µs")
