@@ -13,8 +13,12 @@ vehicle must not enter, ≤ 0 meaning violating — on the edge counts as violat
   is interpolated linearly in clearance between the last compliant point (the current
   position at h = 0, or the previous horizon) and the first violating one;
 * **advisory** — the envelope reaches the fence at some horizon while the centre path
-  does not; ``time_to_breach_s`` is then the (interpolated) time the envelope first
-  reaches it.
+  does not, at a horizon where the vehicle is predicted to be closer to the fence than
+  it is now (closing); ``time_to_breach_s`` is then the (interpolated) time the envelope
+  first reaches it. Without the closing condition a wide envelope would keep an
+  advisory up behind a vehicle flying away from a fence (the sphere reaches back past
+  the current position); such a vehicle must first turn, and the first prediction
+  after the turn raises the advisory again, seconds ahead.
 
 Envelope test: the **sphere** of radius ``r_k`` about the centre ``c_k``, not the paper's
 circle of formulas (18)–(24) in the plane orthogonal to the direction of travel. The
@@ -32,7 +36,8 @@ persistence:
   ``raise_n`` updates. A level above the current one escalates the open episode.
 * **hold / update** — a level holds while its condition is met with ``clear_margin_m``
   of slack (the breach: within the margin of the fence; the warning: a centre within the
-  margin; the advisory: an envelope within the margin). While the observed level equals
+  margin; the advisory: an envelope within the margin, at horizons whose centre is
+  less than the margin farther from the fence than the vehicle is now). While the observed level equals
   the raised one, an update is sent at most every ``min_interval_s``.
 * **de-escalate / clear** — once the raised level has not held for ``clear_after_s``, it
   drops to the highest lower level that still holds, or clears (``level="clear"``,
@@ -126,22 +131,28 @@ def assess(scene: Scene, position_enu: np.ndarray, horizons_s: np.ndarray | None
     tol = EDGE_TOLERANCE_M
     ttb = np.full(c0.shape, NAN)
     if have_path:
+        margin = max(margin_m, tol)
         cp = cl[1:]
         g = cp - r[:, None]
+        # The envelope counts only at horizons where the vehicle is predicted to be
+        # closer to the fence than it is now (closing; with the margin to hold).
+        g_raise = np.where(cp < c0, g, np.inf)
+        g_hold = np.where(cp < c0 + margin, g, np.inf)
         # fmin ignores NaN: a NaN centre or radius never shows a level by itself.
         rows = np.empty((3, len(c0)))
-        np.fmin.reduce(g, axis=0, out=rows[0])
+        np.fmin.reduce(g_raise, axis=0, out=rows[0])
         np.fmin.reduce(cp, axis=0, out=rows[1])
         rows[2] = c0
         observed = ((rows <= tol) * _LEVEL_ROWS).max(axis=0)
-        held = ((rows <= max(margin_m, tol)) * _LEVEL_ROWS).max(axis=0)
+        np.fmin.reduce(g_hold, axis=0, out=rows[0])
+        held = ((rows <= margin) * _LEVEL_ROWS).max(axis=0)
         sel = np.flatnonzero((observed == WARNING) | (observed == ADVISORY))
         if len(sel):
             for j in sel:
-                values = cp[:, j] if observed[j] == WARNING else g[:, j]
+                values = cp[:, j] if observed[j] == WARNING else g_raise[:, j]
                 ttb[j] = _first_crossing(h, c0[j], values)
     else:
-        observed = np.where(c0 <= tol, BREACH, NONE).astype(np.int8)
+        observed = np.where(c0 <= tol, BREACH, NONE).astype(np.int8)  # no path: breach only
         held = np.where(c0 <= max(margin_m, tol), BREACH, NONE).astype(np.int8)
     btype = scene.breach_types(p0, c0) if observed.max(initial=0) == BREACH else np.zeros(c0.shape, np.int8)
     return Assessment(observed, held, ttb, c0, btype)

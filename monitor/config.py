@@ -72,7 +72,7 @@ class PipelineConfig:
     #: Probability the envelope radius is calibrated to contain the true position.
     probability: float = 0.95
     preprocessor: str = "default"
-    classifier: str = "rules"
+    classifier: str = "dagsvm"
     predictor: str = "constant_velocity"
     #: Per-plugin options: {plugin name: {option: value}}.
     options: dict[str, dict[str, Any]] = field(default_factory=dict)

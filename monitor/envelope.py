@@ -30,6 +30,11 @@ How a radius is made::
   so checked against them a prediction looks better than it is against the truth at
   short horizons; the vehicle's residuals may widen the table's radius, never narrow it.
 
+Whatever the table says, no radius is smaller than the p-quantile of a consumer GNSS
+position error (``GNSS_SIGMA_M``; 4.0 m at 95 %): the receiver's own bias is invisible in
+the telemetry, varies from vehicle to vehicle and day to day, and dominates the error of
+the first second or two, so a table learnt on some receivers must not be trusted below it.
+
 ``sigma_m`` is read as a radial RMS spread in metres, ``sqrt(E|error|²)`` (the combination
 of formula (17)). Unknown predictor or no table: ``Envelope.calibrated`` is False and ``q_p``
 falls back to ``sqrt(-ln(1 - p))``, the p-quantile of ``|e|/sigma`` for a horizontal
@@ -70,6 +75,9 @@ TABLE_STATES: tuple[str, ...] = FLIGHT_STATES + ("any",)
 
 
 _EPS = 1e-9
+#: Radial RMS (m) of a consumer GNSS position error that no telemetry reveals (the bias of
+#: the receiver's solution): the radius never falls below its p-quantile (4.0 m at 95 %).
+GNSS_SIGMA_M = 2.3
 #: The online factor's step ``gamma`` is per this much flight time.
 ACI_TIME_UNIT_S = 0.1
 
@@ -400,7 +408,8 @@ class Envelope:
     def __init__(self, predictor_name: str, probability: float = 0.95,
                  table: CalibrationTable | None = None, source: str = "",
                  online: bool = True, aci_gamma: float | None = None,
-                 f_bounds: tuple[float, float] = (1.0, 6.0)):
+                 f_bounds: tuple[float, float] = (1.0, 6.0),
+                 gnss_sigma_m: float = GNSS_SIGMA_M):
         if not 0.5 <= probability < 1.0:
             raise ValueError(f"probability must be in [0.5, 1), got {probability}")
         self.predictor_name = predictor_name
@@ -412,6 +421,7 @@ class Envelope:
         self.aci_gamma = aci_gamma if aci_gamma is not None else (table.aci_gamma if table else 0.05)
         self.log_f_bounds = (math.log(f_bounds[0]), math.log(f_bounds[1]))
         self._fallback_q = math.sqrt(-math.log(1.0 - self.probability))
+        self.min_radius_m = self._fallback_q * max(gnss_sigma_m, 0.0)
         self._states: "weakref.WeakKeyDictionary[Track, _OnlineState]" = weakref.WeakKeyDictionary()
 
     @classmethod
@@ -442,7 +452,7 @@ class Envelope:
             q = self.table.lookup(self.probability, dt_bucket(grid_step_s(track)), state, h)
         else:
             q = np.full(len(h), self._fallback_q)
-        base = q * sigma
+        base = np.maximum(q * sigma, self.min_radius_m)
         if not self.online or len(track) == 0:
             return base
         st = self._online_state(track, h)

@@ -454,10 +454,12 @@ def plot_figures(arr: dict[str, Any], hs: np.ndarray, summary: dict[str, Any], o
     plt.close(fig)
     written.append(str(p))
 
+    ring_horizons = (1.0, 2.0, 3.0, 4.0, 5.0)
     for v in [v for v in ("bpnet", "adams", DEFAULT_VARIANT) if v in variants]:
-        fig, axes = plt.subplots(1, len(FLIGHT_STATES), figsize=(4 * len(FLIGHT_STATES), 4))
+        fig = plt.figure(figsize=(4.2 * len(FLIGHT_STATES), 4.4))
         d = displacement(arr, v)
-        for ax, s in zip(axes, FLIGHT_STATES):
+        for si, s in enumerate(FLIGHT_STATES):
+            ax = fig.add_subplot(1, len(FLIGHT_STATES), si + 1, projection="3d")
             sel = np.nonzero((arr["truth_state"] == s) & (arr["state"] == s) & np.all(np.isfinite(d), axis=1)
                              & (arr["seg_t_s"] > 3.0))[0]
             if not len(sel):
@@ -465,19 +467,23 @@ def plot_figures(arr: dict[str, Any], hs: np.ndarray, summary: dict[str, Any], o
                 continue
             i = sel[len(sel) // 2]
             c, tr, r, now = arr[f"c:{v}"][i], arr["truth"][i], arr[f"r:{v}"][i], arr["now"][i]
-            normals = travel_normals(now, c)
-            for k in range(len(hs)):
-                pts = circle_points(c[k], normals[k], r[k], 32)
-                ax.plot(pts[:, 0] - now[0], pts[:, 1] - now[1], color="tab:orange", lw=0.5, alpha=0.6)
-            ax.plot(c[:, 0] - now[0], c[:, 1] - now[1], "o-", ms=2, color="tab:red", label="predicted")
-            ax.plot(tr[:, 0] - now[0], tr[:, 1] - now[1], "s-", ms=2, color="tab:blue", label="true")
-            ax.plot([0], [0], "k^", label="now")
-            ax.set_aspect("equal", adjustable="datalim")
-            ax.set_title(f"{s}: 10-s error {d[i, -1]:.1f} m")
+            c, tr = c - now, tr - now
+            normals = travel_normals(np.zeros(3), c)
+            for h in ring_horizons:  # the tube: circles of formulas (19)-(24) up to 5 s
+                k = horizon_index(hs, h)
+                pts = circle_points(c[k], normals[k], r[k], 48)
+                pts = np.vstack([pts, pts[:1]])
+                ax.plot(pts[:, 0], pts[:, 1], pts[:, 2], color="tab:orange", lw=0.8, alpha=0.8)
+            ax.plot(c[:, 0], c[:, 1], c[:, 2], "o-", ms=2, color="tab:red", label="predicted")
+            ax.plot(tr[:, 0], tr[:, 1], tr[:, 2], "s-", ms=2, color="tab:blue", label="true")
+            ax.scatter([0], [0], [0], color="k", marker="^", label="now")
+            ax.set_title(f"{s}: error 5 s {d[i, horizon_index(hs, 5.0)]:.1f} m, 10 s {d[i, -1]:.1f} m", fontsize=9)
             ax.set_xlabel("east (m)")
+            ax.set_ylabel("north (m)")
+            ax.set_zlabel("up (m)")
             ax.legend(fontsize=7)
-        axes[0].set_ylabel("north (m)")
-        fig.suptitle(f"{v}: predicted path, true path and the {100 * 0.95:.0f} % envelope circles")
+        fig.suptitle(f"{v}: predicted path (10 s), true path and the {100 * summary.get('probability', 0.95):.0f} % "
+                     f"envelope circles at 1-5 s")
         fig.tight_layout()
         p = out / f"fig6_paths_{v}.png"
         fig.savefig(p, dpi=100)
@@ -616,6 +622,7 @@ def run(args: argparse.Namespace) -> int:
     arr = rec.arrays()
     summary = summarise(arr, rec.horizons_s, variants)
     summary["command"] = " ".join(["uavmon", "evaluate", "prediction"] + sys.argv[3:])
+    summary["probability"] = args.probability
     summary["flights"] = {"n": args.flights, "seed": args.seed, "param_ranges": args.param_ranges,
                           "vehicles": args.vehicles, "duration_s": args.duration}
     print(format_table(summary))

@@ -84,9 +84,8 @@ class VehiclePipeline:
             self.frame = LocalFrame(sample.lat_deg, sample.lon_deg, sample.alt_m)
         try:
             added = self.preprocessor.update(sample, self.frame, self.track)
-        except TelemetryRejected as e:
-            self.counts[e.reason] += 1
-            return None
+        except TelemetryRejected:
+            return None  # counted by the preprocessor itself
         if not added or len(self.track) < MIN_ROWS:
             return None
         try:

@@ -76,6 +76,8 @@ from .track import COLUMNS, Track
 
 #: Samples whose intervals give the link rate (median).
 RATE_WINDOW = 15
+#: Accepted samples searched for interpolation nodes (gap-spaced nodes reach back ~2 gaps).
+NODE_HISTORY = 60
 #: Accepted residuals in the 3σ window.
 SIGMA_WINDOW = 50
 #: Seconds the baseline abandoned by a re-acquisition is dead-reckoned and may be returned to.
@@ -653,7 +655,7 @@ class StreamingPreprocessor:
         newest = len(times) - 1
         if len(grid_t) == 1 and abs(grid_t[0] - times[newest]) < 1e-4:
             return raws[newest][None, :].copy()
-        lo = max(0, newest - 12)
+        lo = max(0, newest - NODE_HISTORY)
         idx = [lo + i for i in choose_nodes(times[lo:], newest - lo, 4)]
         tn = np.array([times[i] for i in idx])
         yn = np.array([raws[i] for i in idx])

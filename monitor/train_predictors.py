@@ -20,8 +20,9 @@ Three disjoint sets of flights, all from the ``train`` ranges, seeds ``--seed + 
 3. test flights (``uavmon evaluate prediction``, ``param_ranges="test"``, other seeds) are
    never touched here.
 
-The shipped files are the output of ``uavmon train predictors`` with its defaults; the
-command and seed are recorded in the JSON headers.
+The shipped files are the output of ``uavmon train predictors`` with its defaults (16
+fitting + 12 calibration flights of 2 vehicles x 300 s, seed 100; about 9 minutes here,
+deterministic); the command and seed are recorded in the JSON headers.
 """
 
 from __future__ import annotations

@@ -40,7 +40,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
@@ -226,13 +225,11 @@ def run_flight(spec, flight_no: int = 0, classifier_factory=None,
 
 def _run_flight_args(args):
     spec, k, model_path, options, degrade = args
-    factory = None
-    if model_path is not None:
-        from plugins.dagsvm import DagSvmClassifier
+    if model_path is None:
+        return run_flight(spec, k, None, degrade=degrade)
+    from plugins.dagsvm import DagSvmClassifier
 
-        def factory():
-            return DagSvmClassifier(model=model_path, **options)
-    return run_flight(spec, k, factory, degrade=degrade)
+    return run_flight(spec, k, lambda: DagSvmClassifier(model=model_path, **options), degrade=degrade)
 
 
 def training_degrades(n_flights: int, seed: int) -> list[tuple[str, ...]]:

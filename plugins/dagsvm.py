@@ -198,7 +198,8 @@ def load_model(path: str | os.PathLike = "") -> StateModel:
     model = _CACHE.get(key)
     if model is None:
         model = _read_model(npz)
-        _CACHE.clear() if len(_CACHE) > 16 else None
+        if len(_CACHE) > 16:  # a retrained file per path, not unbounded growth
+            _CACHE.clear()
         _CACHE[key] = model
     return model
 

@@ -98,6 +98,16 @@ def test_keep_in_polygon_warns_before_the_vehicle_leaves_it():
     assert "predicted to breach inclusion 'square' in 5.9 s (59 m)" in out[0].message
 
 
+def test_no_advisory_behind_a_vehicle_flying_away():
+    scene = project([zone()], FRAME)  # edge at n = 200
+    p = np.array([0.0, 180.0, 50.0])
+    away = p + H[:, None] * np.array([0.0, -5.0, 0.0])
+    wide = radii(5.0, 10.0)  # reaches 105 m at 10 s: far past the fence behind
+    assert assess(scene, p, H, away, wide, 2.0).observed[0] == NONE
+    towards = p + H[:, None] * np.array([0.0, 1.0, 0.0])
+    assert assess(scene, p, H, towards, wide, 2.0).observed[0] == ADVISORY
+
+
 def test_no_path_still_checks_breach():
     gm = GeofenceMonitor(1, [zone()], AlertConfig(), GeofenceConfig())
     out = gm.update(T0, FRAME, np.array([0.0, 300.0, 50.0]), None, None, None)
@@ -121,8 +131,8 @@ def test_warning_needs_m_of_n_and_breach_is_immediate():
     out = step(gm, 0.1, [0, 151, 50], [0, 10, 0])
     assert levels(out) == ["warning"]
     gm2 = GeofenceMonitor(7, [zone()], AlertConfig(raise_m=3, raise_n=3))
-    # 10 m outside, hovering: only the envelope (r = 1 + h) reaches the fence.
-    got = [levels(step(gm2, 0.1 * i, [0, 190, 50], [0, 0, 0])) for i in range(4)]
+    # 10 m outside, drifting closer at 0.5 m/s: only the envelope (r = 1 + h) reaches it.
+    got = [levels(step(gm2, 0.1 * i, [0, 190, 50], [0, 0.5, 0])) for i in range(4)]
     assert got == [[], [], ["advisory"], []]
     # An isolated warning observation among quiet ones never raises.
     gm3 = GeofenceMonitor(7, [zone()], AlertConfig(raise_m=2, raise_n=3))
@@ -420,7 +430,7 @@ def test_service_alerts_a_simulated_breach_over_zenoh(tmp_path, udp_port):
     sub = session.declare_subscriber("uavmon/vehicle/*/alert", got)
     time.sleep(0.5)
     try:
-        send_udp(spec, "127.0.0.1", udp_port, speed=2.0)
+        send_udp(spec, "127.0.0.1", udp_port, speed=3.0)
         time.sleep(1.0)
     finally:
         code, _, out = stop_service(proc)
@@ -428,7 +438,7 @@ def test_service_alerts_a_simulated_breach_over_zenoh(tmp_path, udp_port):
     assert code == 0, out
     alerts = got.of("alert")
     levels = [a["level"] for a in alerts]
-    assert {"advisory", "warning", "breach", "clear"} <= set(levels), " ".join(f"{a['level']}@{a['t'] % 1000:.1f}:{a['distance_m'] or 0:.0f}" for a in alerts)
+    assert {"advisory", "warning", "breach", "clear"} <= set(levels), levels
     first = {lv: levels.index(lv) for lv in set(levels)}
     assert first["advisory"] < first["warning"] < first["breach"], levels
     assert "clear" in levels[first["breach"]:], levels

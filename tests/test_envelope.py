@@ -131,16 +131,26 @@ def test_saved_calibration_round_trips_and_scales_sigma(tmp_path):
     save_calibration(path, {"kf_cv": tab})
     loaded = load_calibration(path)["kf_cv"]
     assert np.array_equal(loaded.quantiles, tab.quantiles)
-    env = Envelope.load("kf_cv", 0.95, str(path), online=False)
+    env = Envelope.load("kf_cv", 0.95, str(path), online=False, gnss_sigma_m=0.0)
     assert env.calibrated
     track = _track_at(100.0, [0, 0, 0])
     path_ = PredictedPath(np.array([1.0, 3.0, 5.0]), np.zeros((3, 3)), np.array([1.0, 2.0, 4.0]))
     r = env.radii(path_, "turn", track)
     assert np.allclose(r, tab.lookup(0.95, 0, "turn", path_.horizons_s) * path_.sigma_m)
     # A predictor the file does not know: uncalibrated fallback sqrt(-ln(1 - p)).
-    other = Envelope.load("bpnet", 0.95, str(path), online=False)
+    other = Envelope.load("bpnet", 0.95, str(path), online=False, gnss_sigma_m=0.0)
     assert not other.calibrated
     assert np.allclose(other.radii(path_, "turn", track), math.sqrt(-math.log(0.05)) * path_.sigma_m)
+
+
+def test_no_radius_is_below_the_gnss_floor():
+    env = Envelope("none", 0.95, online=False)
+    track = _track_at(100.0, [0, 0, 0])
+    path = PredictedPath(np.array([0.5, 5.0]), np.zeros((2, 3)), np.array([0.01, 10.0]))
+    r = env.radii(path, "level", track)
+    assert r[0] == pytest.approx(env_mod.GNSS_SIGMA_M * math.sqrt(-math.log(0.05)))
+    assert r[0] == pytest.approx(3.98, abs=0.01)
+    assert r[1] == pytest.approx(10.0 * math.sqrt(-math.log(0.05)))
 
 
 def test_missing_shipped_table_falls_back_uncalibrated(monkeypatch, tmp_path):
