@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -73,7 +74,9 @@ class VehiclePipeline:
         return out
 
     def _geofence_monitor(self):
-        if self._geofence is None and self.fences:
+        g = self.cfg.geofence
+        limits = math.isfinite(g.min_alt_m) or math.isfinite(g.max_alt_m)
+        if self._geofence is None and (self.fences or limits):
             from alerts.rules import GeofenceMonitor
 
             self._geofence = GeofenceMonitor(self.vehicle_id, self.fences, self.cfg.alerts, self.cfg.geofence)
