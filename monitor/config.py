@@ -73,7 +73,7 @@ class PipelineConfig:
     probability: float = 0.95
     preprocessor: str = "default"
     classifier: str = "dagsvm"
-    predictor: str = "constant_velocity"
+    predictor: str = "default"
     #: Per-plugin options: {plugin name: {option: value}}.
     options: dict[str, dict[str, Any]] = field(default_factory=dict)
 

@@ -199,13 +199,15 @@ def dt_bucket(dt_s: float) -> int:
     return int(np.searchsorted(DT_BUCKET_EDGES_S, dt_s, side="left"))
 
 
-def grid_step_s(track: Track, rows: int = 8) -> float:
-    """The track's current grid step: the median spacing of its newest rows (0.1 s if unknown)."""
+def grid_step_s(track: Track) -> float:
+    """The track's current grid step (the spacing of its newest rows; 0.1 s if unknown).
+
+    The preprocessor keeps the track on a uniform grid, so the last spacing is the step."""
     n = len(track)
     if n < 2:
         return 0.1
-    t = track.t[-min(n, rows):]
-    return float(np.median(np.diff(t)))
+    t = track.t
+    return float(t[-1] - t[-2])
 
 
 def fit_calibration_table(scores: np.ndarray, state_idx: np.ndarray, horizon_idx: np.ndarray,

@@ -580,6 +580,8 @@ def robust_poly_fit(t: np.ndarray, pos: np.ndarray, degree: int = 2, min_thresho
         r = np.sqrt(np.einsum("ij,ij->i", d, d))
         rk = r[keep]
         resid = float(np.sqrt(np.mean(rk * rk)))
+        if keep.all() and float(rk.max()) <= min_threshold_m:
+            break  # the usual case: nothing near a glitch, no need for the medians
         med = float(np.median(rk))
         threshold = max(min_threshold_m, med + 3.0 * 1.4826 * float(np.median(np.abs(rk - med))))
         if rk.max() <= threshold and keep.all():
