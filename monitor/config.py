@@ -32,8 +32,9 @@ class ServiceConfig:
     allow_system_ids: tuple[int, ...] = ()
     #: Unknown system ids tracked at most (the rest are counted and reported).
     max_vehicles: int = 256
-    #: Bound of each per-vehicle queue between MAVSDK's callbacks and the pipeline.
-    queue_size: int = 256
+    #: Bound of each per-vehicle queue between MAVSDK's callbacks and the pipeline, in
+    #: messages (about 50 a second per vehicle at 10 Hz); when full the oldest is dropped.
+    queue_size: int = 64
     #: Seconds between two publications of the status of every vehicle.
     status_interval_s: float = 1.0
     log_level: str = "info"

@@ -75,7 +75,9 @@ class Link:
 
 
 class Inbox:
-    """Bounded hand-over from MAVSDK's callback thread to one vehicle's asyncio task."""
+    """Bounded hand-over from MAVSDK's callback thread to one vehicle's asyncio task.
+
+    Items are ``(received_t_s, component_id, message name, fields JSON)``."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop, maxlen: int):
         self._loop = loop
@@ -88,12 +90,16 @@ class Inbox:
         self.last_offer_s = 0.0  # wall time of the newest item offered (liveness)
 
     def offer(self, item) -> None:
-        """Any thread. Never blocks: a full inbox drops the item and counts it."""
+        """Any thread. Never blocks: a full inbox drops its *oldest* item and counts it,
+        so that a consumer that falls behind sees fresh data, not a growing backlog."""
         self.received += 1
         self.last_offer_s = item[0]
         if len(self._items) >= self._maxlen:
             self.dropped += 1
-            return
+            try:
+                self._items.popleft()
+            except IndexError:  # drained meanwhile
+                pass
         self._items.append(item)
         if self._waiting:
             self._waiting = False
@@ -118,7 +124,7 @@ class Inbox:
 class MavlinkIngest:
     """Links → frame checks → MAVSDK → per-system MavlinkDirect taps → ``Inbox``."""
 
-    def __init__(self, cfg: ServiceConfig, on_system: Callable[[int], Inbox | None]):
+    def __init__(self, cfg: ServiceConfig, on_system: Callable[[int, bool], Inbox | None]):
         self.cfg = cfg
         self.links = [Link.parse(u) for u in cfg.mavlink]
         self._on_system = on_system
@@ -341,7 +347,9 @@ class MavlinkIngest:
             sid = system.get_system_id()
             if sid in self._taps:
                 continue
-            inbox = self._on_system(sid)
+            # MAVSDK discovered it from a HEARTBEAT our taps were too late to see: tell the
+            # service whether that was an autopilot, so its first second is not lost.
+            inbox = self._on_system(sid, system.has_autopilot())
             if inbox is None:
                 self._taps[sid] = (system, _NoTap())
                 continue

@@ -123,11 +123,12 @@ class Service:
             await self._shutdown()
 
     async def _shutdown(self) -> None:
+        for v in self.vehicles.values():  # first, so that nothing competes with the flush
+            if v.task:
+                v.task.cancel()
         await self.ingest.stop()
         now = time.time()
         for v in self.vehicles.values():
-            if v.task:
-                v.task.cancel()
             if v.flight_id is not None and self.writer:
                 self.writer.call("set_summary", v.flight_id, self._summary(v))
                 self.writer.call("end_flight", v.flight_id, v.last_seen_s or now)
@@ -138,13 +139,15 @@ class Service:
         log.info("uavmon stopped: %d updates processed", self.processed)
 
     # ---- vehicles --------------------------------------------------------------------
-    def _on_system(self, system_id: int) -> Inbox | None:
+    def _on_system(self, system_id: int, has_autopilot: bool = False) -> Inbox | None:
         if system_id in self.vehicles:
             return self.vehicles[system_id].inbox
         inbox = Inbox(self._loop, self.cfg.service.queue_size)
         v = Vehicle(system_id, inbox, TelemetryFuser(system_id))
         v.task = asyncio.create_task(self._vehicle_task(v), name=f"vehicle {system_id}")
         self.vehicles[system_id] = v
+        if has_autopilot:
+            self._become_vehicle(v, time.time())
         return inbox
 
     def _become_vehicle(self, v: Vehicle, t_s: float) -> None:
@@ -159,6 +162,7 @@ class Service:
     async def _vehicle_task(self, v: Vehicle) -> None:
         while True:
             items = await v.inbox.drain()
+            await asyncio.sleep(0)  # fairness: every vehicle gets its turn between batches
             try:
                 self._handle(v, items)
             except MonitorError as e:

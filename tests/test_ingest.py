@@ -43,7 +43,7 @@ async def _run(cfg: ServiceConfig, feed):
     loop = asyncio.get_running_loop()
     inboxes: dict[int, Inbox] = {}
 
-    def on_system(sid):
+    def on_system(sid, has_autopilot):
         inboxes[sid] = Inbox(loop, 64)
         return inboxes[sid]
 
