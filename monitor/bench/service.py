@@ -4,8 +4,8 @@ For each fleet size it starts ``uavmon run`` worker processes (real MAVSDK, real
 a real SQLite file each; ``--per-worker`` vehicles per worker), replays a pre-generated
 simulator stream to them over UDP in real time at 10 Hz, subscribes to every prediction
 with a separate Zenoh session, and reports: vehicles served, position updates sent and
-processed per second (position updates that reached a pipeline, against those sent after
-each vehicle's first heartbeat), receipt-to-publish latency p50 / p99 (measured inside the service
+processed per second (position updates that reached a pipeline, against those sent),
+receipt-to-publish latency p50 / p99 (measured inside the service
 from the moment a sample was received to the moment its prediction was put on Zenoh),
 MAVSDK callback drops and inbox drops, CPU (cores used, summed over workers) and peak RSS.
 It prints a table and writes it as JSON. It never fails on a timing.
@@ -57,15 +57,11 @@ def _datagrams(n: int, duration_s: float, rate_hz: float, seed: int):
     ticks: dict[tuple[int, int], bytearray] = defaultdict(bytearray)
     t0 = None
     positions = 0
-    announced: set[int] = set()  # a system is a vehicle from its first HEARTBEAT on
     for t, sid, data in messages:
         t0 = t if t0 is None else t0
         ticks[(int((t - t0) * rate_hz), sid)] += data
-        if data[0] == 0xFD and data[8] == 0 and data[9] == 0:
-            if data[7] == 0:
-                announced.add(sid)
-            elif data[7] == 33 and sid in announced:
-                positions += 1
+        if data[0] == 0xFD and data[7] == 33 and data[8] == 0 and data[9] == 0:
+            positions += 1
     out = sorted((k / rate_hz, sid, bytes(d)) for (k, sid), d in ticks.items())
     return out, positions
 
