@@ -22,6 +22,7 @@ from pathlib import Path
 from . import config as config_mod
 
 DEMO_FENCES = "demo_fences.geojson"
+MISSION_S = 900.0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -94,9 +95,19 @@ async def _demo(args: argparse.Namespace) -> int:
         geofence={"files": (str(fence_file),)},
     )
     stop = threading.Event()
-    duration = args.duration or 24 * 3600.0
-    spec = SimSpec(vehicles=args.vehicles, seed=args.seed, duration_s=duration + 5.0)
-    sim = threading.Thread(target=send_udp, args=(spec, "127.0.0.1", udp, 1.0, stop), daemon=True)
+    duration = args.duration or float("inf")
+
+    def fly() -> None:
+        # Missions of at most MISSION_S each (the simulator integrates a mission up front),
+        # a new one, from a new seed, until the demo ends.
+        k = 0
+        while not stop.is_set():
+            spec = SimSpec(vehicles=args.vehicles, seed=args.seed + k,
+                           duration_s=min(MISSION_S, duration + 5.0))
+            send_udp(spec, "127.0.0.1", udp, 1.0, stop)
+            k += 1
+
+    sim = threading.Thread(target=fly, daemon=True)
 
     zc = zenoh.Config()
     zc.insert_json5("mode", '"client"')

@@ -60,3 +60,14 @@ def test_not_a_log(tmp_path):
 
 def test_bad_mavlink_url():
     _one_line_error(uavmon("run", "--mavlink", "carrier-pigeon://x", "--duration", "1"), "--mavlink")
+
+
+def test_demo_runs_and_says_where_the_data_went(tmp_path):
+    import sqlite3
+
+    db = tmp_path / "demo.db"
+    r = uavmon("demo", "--duration", "8", "--db", str(db), "--vehicles", "2")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "History database:" in r.stdout and str(db) in r.stdout
+    con = sqlite3.connect(db)
+    assert con.execute("SELECT count(DISTINCT vehicle_id) FROM predictions").fetchone()[0] == 2
