@@ -19,7 +19,7 @@ import zenoh
 import monitor.config as config_mod
 from monitor.bus import default_worker_id
 
-from .zenoh_util import (ROOT, Inbox, MavlinkFeed, Proc, Router, free_udp_port, liveliness_tokens,
+from .zenoh_util import (ROOT, Inbox, wait_until, MavlinkFeed, Proc, Router, free_udp_port, liveliness_tokens,
                          open_client, write_circle_fence)
 
 pytestmark = pytest.mark.integration
@@ -46,12 +46,7 @@ class Tokens:
         return {k for k, up in state.items() if up}
 
     def wait(self, predicate, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if predicate(self):
-                return True
-            time.sleep(0.05)
-        return predicate(self)
+        return wait_until(lambda: predicate(self), timeout_s)
 
 
 def _vehicles(inbox: Inbox, suffix: str) -> set[int]:

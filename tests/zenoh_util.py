@@ -203,12 +203,17 @@ class Inbox:
             return [k for k, _, _ in self.items]
 
     def wait(self, predicate, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if predicate(self):
-                return True
-            time.sleep(0.05)
-        return predicate(self)
+        return wait_until(lambda: predicate(self), timeout_s)
+
+
+def wait_until(condition, timeout_s: float) -> bool:
+    """Poll ``condition()`` every 50 ms until it holds or ``timeout_s`` passes."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.05)
+    return bool(condition())
 
 
 # ---- certificates ----------------------------------------------------------------------
