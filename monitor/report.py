@@ -340,7 +340,7 @@ def flight_page(store: HistoryStore, flight: dict[str, Any], out_dir: Path) -> P
     out_dir.mkdir(parents=True, exist_ok=True)
     data = FlightData(store, flight)
     s = data.stats
-    parts = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>",
+    parts = ["<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>",
              f"<title>uavmon flight {flight['id']}</title><style>{CSS}</style></head><body>",
              f"<h1>Flight {flight['id']}: vehicle {_esc(flight['vehicle_id'])}</h1>",
              _rows(["source", "started (UTC)", "ended (UTC)", "duration", "samples", "rate"],
