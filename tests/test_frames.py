@@ -1,4 +1,3 @@
-import pytest
 from hypothesis import given, strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
 
