@@ -580,6 +580,87 @@ def format_db(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+#: A log position is interpolated only between samples at most this far apart.
+SELF_MAX_GAP_S = 2.0
+
+
+def evaluate_db_self(db: str) -> dict[str, Any]:
+    """Score a replayed log with no known truth: each stored prediction against the
+    position the log itself reports at ``t + horizon`` (interpolated between samples at
+    most ``SELF_MAX_GAP_S`` apart), beside constant velocity from the reported velocity at
+    ``t`` (the cleaned telemetry row of the same update)."""
+    from .geo import LocalFrame
+    from .store import HistoryStore
+
+    out: dict[str, Any] = {"models": {}, "flights": []}
+    per_model: dict[str, dict[str, list]] = {}
+    with HistoryStore(db, create=False) as store:
+        for fl in store.flights():
+            tel = store.arrays("telemetry", fl["id"])
+            p = store.arrays("predictions", fl["id"])
+            if len(tel.get("t", [])) < 2 or not len(p.get("t", [])):
+                continue
+            frame = LocalFrame(float(tel["lat"][0]), float(tel["lon"][0]), float(tel["alt_m"][0]))
+            te, tn, tu = frame.to_enu(tel["lat"], tel["lon"], tel["alt_m"])
+            t = tel["t"]
+            target = p["t"] + p["horizon_s"]
+            j = np.searchsorted(t, target)
+            ok = (j > 0) & (j < len(t))
+            jj = np.clip(j, 1, len(t) - 1)
+            ok &= (t[jj] - t[jj - 1]) <= SELF_MAX_GAP_S
+            true = np.stack([np.interp(target, t, a) for a in (te, tn, tu)], axis=1)
+            pe, pn, pu = frame.to_enu(p["lat"], p["lon"], p["alt_m"])
+            dist = np.linalg.norm(np.stack([pe, pn, pu], axis=1) - true, axis=1)
+            # Constant velocity from the reported velocity of the row the prediction was made at.
+            k = np.clip(np.searchsorted(t, p["t"]), 0, len(t) - 1)
+            same = np.abs(t[k] - p["t"]) < 1e-6
+            v = np.stack([tel["ve_m_s"][k], tel["vn_m_s"][k], -tel["vd_m_s"][k]], axis=1)
+            start = np.stack([te[k], tn[k], tu[k]], axis=1)
+            cv = start + v * p["horizon_s"][:, None]
+            cv_dist = np.linalg.norm(cv - true, axis=1)
+            cv_ok = ok & same & np.all(np.isfinite(v), axis=1)
+            out["flights"].append({"flight_id": fl["id"], "vehicle_id": fl["vehicle_id"],
+                                   "source": fl.get("source"), "scored": int(ok.sum())})
+            for m in np.unique(p["model"]):
+                sel = p["model"] == m
+                acc = per_model.setdefault(str(m), {"h": [], "d": [], "r": [], "cv": [], "ok": [], "cv_ok": []})
+                for key, arr in (("h", p["horizon_s"]), ("d", dist), ("r", p["radius_m"]), ("cv", cv_dist),
+                                 ("ok", ok), ("cv_ok", cv_ok)):
+                    acc[key].append(arr[sel])
+    for m, acc in per_model.items():
+        h, d, r, cvd, ok, cv_ok = (np.concatenate(acc[k]) for k in ("h", "d", "r", "cv", "ok", "cv_ok"))
+        rows = {}
+        for hv in np.unique(h):
+            sel = (h == hv) & ok
+            both = sel & cv_ok
+            if not sel.any():
+                continue
+            row = {"n": int(sel.sum()), "median_m": float(np.median(d[sel])),
+                   "mean_m": float(np.mean(d[sel])), "coverage": float(np.mean(d[sel] <= r[sel])),
+                   "n_cv": int(both.sum())}
+            if both.any():
+                row["cv_median_m"] = float(np.median(cvd[both]))
+                row["median_vs_cv"] = float(np.median(d[both]) / max(np.median(cvd[both]), 1e-9))
+            rows[f"{hv:g}"] = row
+        out["models"][m] = rows
+    if not out["models"]:
+        raise InputError(f"{db}: no prediction whose horizon the log covers")
+    return out
+
+
+def format_db_self(result: dict[str, Any]) -> str:
+    lines = ["scored against the log's own later positions (no truth); constant velocity from the "
+             "reported velocity beside:"]
+    for m, rows in result["models"].items():
+        lines.append(f"model {m}:")
+        lines.append(f"  {'horizon':>8}{'n':>7}{'median m':>10}{'CV median':>11}{'ratio':>7}{'coverage':>10}")
+        for h, row in rows.items():
+            lines.append(f"  {h:>8}{row['n']:>7}{row['median_m']:10.2f}"
+                         f"{row.get('cv_median_m', float('nan')):11.2f}"
+                         f"{row.get('median_vs_cv', float('nan')):7.2f}{row['coverage']:10.3f}")
+    return "\n".join(lines)
+
+
 # ------------------------------------------------------------------------------- CLI
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--flights", type=int, default=8, help="simulated test flights (default 8)")
@@ -592,19 +673,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variants", help="comma-separated subset of: " + ", ".join(VARIANTS))
     p.add_argument("--calibration", default="", help="envelope calibration file (default: shipped)")
     p.add_argument("--probability", type=float, default=0.95)
-    p.add_argument("--db", help="history database of a replayed flight (with --truth)")
-    p.add_argument("--truth", help="the replayed .tlog (its .truth.csv sidecar is read)")
+    p.add_argument("--db", help="history database of a replayed flight: scored against --truth, "
+                                "or without it against the log's own later positions")
+    p.add_argument("--truth", help="the replayed simulator .tlog (its .truth.csv sidecar is read)")
     p.add_argument("--out", default="prediction_eval", help="folder for the JSON table and PNGs")
     p.add_argument("--no-plots", action="store_true")
 
 
 def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    if args.db or args.truth:
-        if not (args.db and args.truth):
-            raise ConfigError("--db and --truth go together")
-        result = evaluate_db(args.db, args.truth)
-        print(format_db(result))
+    if args.truth and not args.db:
+        raise ConfigError("--truth needs --db (the database the log was replayed into)")
+    if args.db:
+        if args.truth:
+            result = evaluate_db(args.db, args.truth)
+            print(format_db(result))
+        else:
+            result = evaluate_db_self(args.db)
+            print(format_db_self(result))
         out.mkdir(parents=True, exist_ok=True)
         (out / "prediction_eval_db.json").write_text(json.dumps(result, indent=1))
         return 0
