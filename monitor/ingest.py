@@ -45,6 +45,7 @@ log = logging.getLogger("uavmon.ingest")
 #: A second source may take over a system id once its first source is silent this long.
 SOURCE_HANDOVER_S = 3.0
 READ_TIMEOUT_S = 0.2
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)  # Linux
 #: Distinct unknown system ids remembered for the report (beyond: counted only).
 MAX_UNKNOWN_IDS_REPORTED = 64
 
@@ -193,15 +194,25 @@ class MavlinkIngest:
     # is dropped, counted, at the bounded inboxes.
     def _udp_reader(self, link: Link) -> None:
         sock = self._sockets[-1]
+        # Linux counts datagrams dropped for a full receive buffer (SO_RXQ_OVFL): the only
+        # loss that happens before our own counters see anything.
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+            ancillary = socket.CMSG_SPACE(4)
+        except OSError:
+            ancillary = 0
         while not self._threads_stop.is_set():
             try:
-                data, addr = sock.recvfrom(65536)
+                data, cmsgs, _flags, addr = sock.recvmsg(65536, ancillary)
             except socket.timeout:
                 continue
             except OSError as e:
                 if not self._threads_stop.is_set():
                     log.error("udp %s:%d: %s", link.host, link.port, e)
                 return
+            for level, kind, value in cmsgs:
+                if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(value) >= 4:
+                    self.stats[f"udp_buffer_drops:{link.port}"] = int.from_bytes(value[:4], "little")
             self.feed(data, f"udp:{addr[0]}:{addr[1]}")
 
     def _tcp_reader(self, link: Link) -> None:

@@ -7,7 +7,8 @@ with a separate Zenoh session, and reports: vehicles served, position updates se
 processed per second (position updates that reached a pipeline, against those sent),
 receipt-to-publish latency p50 / p99 (measured inside the service
 from the moment a sample was received to the moment its prediction was put on Zenoh),
-MAVSDK callback drops and inbox drops, CPU (cores used, summed over workers) and peak RSS.
+MAVSDK callback drops, inbox drops and datagrams the kernel dropped for a full socket
+buffer, CPU (cores used, summed over workers) and peak RSS.
 It prints a table and writes it as JSON. It never fails on a timing.
 """
 
@@ -156,6 +157,7 @@ def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
     lat99 = max((r["latency_p99_ms"] for r in rep), default=float("nan"))
     inbox_drops = sum(c.get("inbox_dropped", 0) for r in rep for c in r["per_vehicle"].values())
     mavsdk_drops = sum(r["ingest"].get("mavsdk_callbacks_dropped", 0) for r in rep)
+    udp_drops = sum(n for r in rep for k, n in r["ingest"].items() if k.startswith("udp_buffer_drops"))
     served = sum(len(r["vehicles"]) for r in rep)
     return {
         "vehicles": n, "workers": workers, "served": served,
@@ -164,7 +166,7 @@ def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
         "processed_share": processed / max(1, positions_sent),
         "predictions_received": sum(counts.values()),
         "latency_p50_ms": lat50, "latency_p99_ms": lat99,
-        "mavsdk_callback_drops": mavsdk_drops, "inbox_drops": inbox_drops,
+        "mavsdk_callback_drops": mavsdk_drops, "inbox_drops": inbox_drops, "udp_buffer_drops": udp_drops,
         "cpu_cores": cpu / wall, "peak_rss_mb": sum(peak_rss) / 2 ** 20, "wall_s": wall,
     }
 
@@ -179,7 +181,7 @@ def run(args: argparse.Namespace) -> int:
                   f"{row['updates_processed_per_s']:7.0f}/{row['position_updates_sent_per_s']:7.0f} updates/s "
                   f"({100 * row['processed_share']:.1f} %), latency p50 {row['latency_p50_ms']:6.1f} ms "
                   f"p99 {row['latency_p99_ms']:6.1f} ms, drops mavsdk {row['mavsdk_callback_drops']} "
-                  f"inbox {row['inbox_drops']}, cpu {row['cpu_cores']:.2f} cores, "
+                  f"inbox {row['inbox_drops']} udp {row['udp_buffer_drops']}, cpu {row['cpu_cores']:.2f} cores, "
                   f"rss {row['peak_rss_mb']:.0f} MB", flush=True)
     machine = {"cpus": os.cpu_count(), "python": platform.python_version(),
                "platform": platform.platform(), "processor": platform.processor() or platform.machine()}
