@@ -92,7 +92,9 @@ def test_cli_rejects_bad_options():
     with pytest.raises(ConfigError):
         ev.run(p.parse_args(["--variants", "nope"]))
     with pytest.raises(ConfigError):
-        ev.run(p.parse_args(["--db", "x.db"]))
+        ev.run(p.parse_args(["--truth", "x.tlog"]))
+    with pytest.raises(InputError):  # --db alone scores against the log itself: it must exist
+        ev.run(p.parse_args(["--db", "no-such.db"]))
 
 
 def test_db_mode_scores_a_replayed_tlog(tmp_path):
