@@ -92,6 +92,10 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(error: Exception) -> str:
+    return " ".join(str(error).split())
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
@@ -102,10 +106,10 @@ def main(argv: list[str] | None = None) -> int:
         module = importlib.import_module(args._module)
         return int(module.run(args) or 0)
     except (ConfigError, InputError) as e:
-        sys.stderr.write(f"uavmon: error: {e}\n")
+        sys.stderr.write(f"uavmon: error: {_one_line(e)}\n")
         return 2
     except MonitorError as e:
-        sys.stderr.write(f"uavmon: error: {e}\n")
+        sys.stderr.write(f"uavmon: error: {_one_line(e)}\n")
         return 1
     except KeyboardInterrupt:
         return 130

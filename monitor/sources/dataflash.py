@@ -51,6 +51,21 @@ VELOCITY_MAX_AGE_S = 0.5
 #: (UNIX time from which, GPS − UTC seconds).
 LEAP_SECONDS = ((1_341_100_800, 16), (1_435_708_800, 17), (1_483_228_800, 18))
 WANTED = ("GPS", "POS", "ATT", "BARO", "IMU", "XKF1", "NKF1", "PARM")
+#: Numeric fields a row must carry to be used (a damaged FMT can rename or drop columns).
+REQUIRED = {
+    "GPS": ("TimeUS", "Lat", "Lng", "Alt"), "POS": ("TimeUS", "Lat", "Lng", "Alt"),
+    "ATT": ("TimeUS", "Roll", "Pitch", "Yaw"), "BARO": ("TimeUS", "Press"),
+    "IMU": ("TimeUS", "GyrX", "GyrY", "GyrZ", "AccX", "AccY", "AccZ"),
+    "XKF1": ("TimeUS", "VN", "VE", "VD"), "NKF1": ("TimeUS", "VN", "VE", "VD"), "PARM": (),
+}
+
+
+def _usable(row: dict, required: tuple[str, ...]) -> bool:
+    for key in required:
+        value = row.get(key)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            return False
+    return True
 
 
 def gps_to_unix(week: np.ndarray, ms: np.ndarray) -> np.ndarray:
@@ -147,10 +162,15 @@ class DataFlashSource:
                         break
                     name = msg.get_type()
                     if name in rows:
-                        rows[name].append(msg.to_dict())
+                        row = msg.to_dict()
+                        if _usable(row, REQUIRED[name]):
+                            rows[name].append(row)
+                        else:
+                            report["bad_format"] = report.get("bad_format", 0) + 1
         except Exception as e:  # noqa: BLE001 - DFReader raises many kinds on a bad file
+            detail = " ".join(str(e).split())  # one line, whatever DFReader said
             raise LogFormatError(f"{path}: not a readable DataFlash log "
-                                 f"({type(e).__name__}: {e})") from e
+                                 f"({type(e).__name__}: {detail})") from e
         count(report, "bad_record", damaged_stretches(chatter.getvalue()))
         damage = self._text_damage(path) if text else self._binary_damage(path, reader)
         vehicle_id = 1
