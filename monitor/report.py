@@ -70,6 +70,13 @@ def _pyplot():
     return plt
 
 
+def _save(fig, path: Path) -> None:
+    """Lay out, write as PNG and release one figure."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    _pyplot().close(fig)
+
+
 def _colour(state: str) -> str:
     return STATE_COLOURS.get(state, STATE_COLOURS["unknown"])
 
@@ -142,9 +149,7 @@ def fig_track(data: FlightData, path: Path) -> None:
                  if data.frame else "track")
     ax.grid(alpha=.3)
     _legend(ax, data.labels)
-    fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def fig_altitude(data: FlightData, path: Path) -> None:
@@ -156,9 +161,7 @@ def fig_altitude(data: FlightData, path: Path) -> None:
     ax.set_ylabel("altitude AMSL (m)")
     ax.grid(alpha=.3)
     _legend(ax, data.labels)
-    fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def tube_moments(pred_t: np.ndarray, count: int = TUBE_MOMENTS) -> np.ndarray:
@@ -211,9 +214,7 @@ def fig_tubes(data: FlightData, path: Path) -> int:
     axes.flat[0].legend(fontsize=7, loc="best")
     fig.suptitle(f"predicted tubes ({model}) against what the vehicle then did; east/north m",
                  fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path)
     return len(moments)
 
 
@@ -278,9 +279,7 @@ def fig_error(table: list[dict[str, Any]], probability: float, path: Path) -> No
     bx.set_title("envelope coverage by horizon", fontsize=10)
     bx.grid(alpha=.3)
     bx.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def fig_alerts(data: FlightData, path: Path) -> None:
@@ -312,9 +311,7 @@ def fig_alerts(data: FlightData, path: Path) -> None:
     ax.set_xlabel("time since the first sample (s); band: flight state")
     ax.set_title("alerts: raised → cleared", fontsize=10)
     ax.grid(alpha=.3, axis="x")
-    fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    _save(fig, path)
 
 
 # ------------------------------------------------------------------ HTML
