@@ -274,15 +274,16 @@ def manoeuvre_totals(logs: list[FlightLog]) -> dict[str, np.ndarray]:
 def sa_dataset(logs: list[FlightLog], windows: Iterable[float], stride_s: float = FIT_STRIDE_S,
                fade_s: float = 4.0, orbit_min_turn_deg: float = 200.0,
                remaining: dict[str, np.ndarray] | None = None):
-    """Candidates per window choice, the truth and the states at every fitting point."""
+    """Candidates, turning phase and spread regressors per window choice, the truth and
+    the states at every fitting point."""
     from plugins.kalman import estimate_kinematics
-    from plugins.state_aware import WEIGHT_HORIZONS_S, candidates, turning_phase
+    from plugins.state_aware import WEIGHT_HORIZONS_S, candidates, sigma_features, turning_phase
 
     hs = np.asarray(WEIGHT_HORIZONS_S)
     windows = tuple(windows)
     cand_h = {w: [] for w in windows}
     cand_v = {w: [] for w in windows}
-    resid = {w: [] for w in windows}
+    feats = {w: [] for w in windows}
     phase = {w: [] for w in windows}
     truth, rec, tru, vtype = [], [], [], []
     for log in logs:
@@ -297,14 +298,14 @@ def sa_dataset(logs: list[FlightLog], windows: Iterable[float], stride_s: float 
                 h, v = candidates(view, k, hs, fade_s, orbit_min_turn_deg, str(log.state[end - 1]), remaining)
                 cand_h[w].append(h.astype(np.float32))
                 cand_v[w].append(v.astype(np.float32))
-                resid[w].append(k.resid)
+                feats[w].append(sigma_features(k))
                 phase[w].append(turning_phase(k))
             truth.append(tp)
             rec.append(str(log.state[end - 1]))
             tru.append(str(log.truth.state[log.truth.index(t)]))
             vtype.append(log.vehicle_type)
     return ({w: np.asarray(cand_h[w]) for w in windows}, {w: np.asarray(cand_v[w]) for w in windows},
-            {w: np.asarray(resid[w]) for w in windows}, np.asarray(truth), np.asarray(rec), np.asarray(tru),
+            {w: np.asarray(feats[w]) for w in windows}, np.asarray(truth), np.asarray(rec), np.asarray(tru),
             np.asarray(vtype), {w: np.asarray(phase[w]) for w in windows})
 
 
@@ -341,22 +342,34 @@ def fit_simplex_weights(cands: np.ndarray, target: np.ndarray, prior: np.ndarray
     return sol / sol.sum()
 
 
+def fit_sigma(feats: np.ndarray, d2: np.ndarray) -> np.ndarray:
+    """Non-negative least squares of squared errors (n, H) on the spread regressors (n, J):
+    coefficients (H, J) of ``sigma(h)² = Σ_j b_hj x_j`` (``plugins.state_aware``)."""
+    from scipy.optimize import nnls
+
+    scale = np.maximum(np.sqrt(np.mean(feats * feats, axis=0)), 1e-9)  # condition the columns
+    return np.stack([nnls(feats / scale, d2[:, h])[0] / scale for h in range(d2.shape[1])])
+
+
 def fit_state_aware(data, prior_h: np.ndarray, prior_v: np.ndarray, min_points: int = 60,
                     by: str = "rec") -> dict[str, Any]:
-    """Per state: the best kinematics window, then per turning phase (straight / turning)
-    and horizon the candidate weights; and the RMS error left per cell.
+    """Per state: the best kinematics window, then per turning phase and horizon the
+    candidate weights and the spread coefficients (``fit_sigma``).
 
-    Weight arrays are (states + any, 2 phases, H, M); a cell with fewer than
-    ``min_points`` points keeps its prior."""
-    from plugins.state_aware import H_MODELS, V_MODELS, WEIGHT_HORIZONS_S, WEIGHT_KEYS
+    Weight arrays are (states + any, phases, H, M); a cell with fewer than
+    ``min_points`` points keeps its prior weights and takes the spread of the same phase
+    over all states (``any``)."""
+    from plugins.state_aware import (DEFAULT_SIGMA_COEF, H_MODELS, N_PHASES, PHASES, V_MODELS,
+                                     WEIGHT_HORIZONS_S, WEIGHT_KEYS)
 
-    cand_h, cand_v, resid, truth, rec, tru, _vt, phase = data
+    cand_h, cand_v, feats, truth, rec, tru, _vt, phase = data
     windows = sorted(cand_h)
     states = rec if by == "rec" else tru
     n_h = len(WEIGHT_HORIZONS_S)
     w_h = np.array(prior_h, dtype=float)
     w_v = np.array(prior_v, dtype=float)
-    rms = np.tile((1.0 + 0.5 * np.asarray(WEIGHT_HORIZONS_S))[None, None, :], (len(WEIGHT_KEYS), 2, 1))
+    sig = np.tile(DEFAULT_SIGMA_COEF, (len(WEIGHT_KEYS), N_PHASES, 1, 1))
+    fitted_sig = np.zeros((len(WEIGHT_KEYS), N_PHASES), bool)
     chosen: dict[str, float] = {}
     report: dict[str, Any] = {}
 
@@ -366,18 +379,15 @@ def fit_state_aware(data, prior_h: np.ndarray, prior_v: np.ndarray, min_points: 
         y = truth[sel]
         wh = np.zeros((n_h, len(H_MODELS)))
         wv = np.zeros((n_h, len(V_MODELS)))
-        err = np.zeros(n_h)
-        sq = np.zeros(n_h)
+        d2 = np.zeros((int(sel.sum()), n_h))
         for hi in range(n_h):
             wh[hi] = fit_simplex_weights(np.transpose(ch[:, :, hi, :], (1, 0, 2)), y[:, hi, :2], prior_h[si, ph, hi])
             wv[hi] = fit_simplex_weights(np.transpose(cv[:, :, hi], (1, 0))[:, :, None], y[:, hi, 2:3],
                                          prior_v[si, ph, hi])
             p_h = np.einsum("nmj,m->nj", ch[:, :, hi, :], wh[hi])
             p_v = cv[:, :, hi] @ wv[hi]
-            d2 = np.sum((p_h - y[:, hi, :2]) ** 2, axis=1) + (p_v - y[:, hi, 2]) ** 2
-            err[hi] = np.mean(np.sqrt(d2))
-            sq[hi] = np.sqrt(np.mean(d2))
-        return wh, wv, err, sq
+            d2[:, hi] = np.sum((p_h - y[:, hi, :2]) ** 2, axis=1) + (p_v - y[:, hi, 2]) ** 2
+        return wh, wv, np.mean(np.sqrt(d2), axis=0), fit_sigma(feats[w][sel], d2)
 
     for si, key in enumerate(WEIGHT_KEYS):
         in_state = np.ones(len(states), bool) if key == "any" else states == key
@@ -387,13 +397,13 @@ def fit_state_aware(data, prior_h: np.ndarray, prior_v: np.ndarray, min_points: 
         best = None
         for w in windows:
             total, cells = 0.0, []
-            for ph in (0, 1):
+            for ph in range(N_PHASES):
                 sel = in_state & (phase[w] == ph)
                 if sel.sum() < min_points:
                     cells.append(None)
                     continue
-                wh, wv, err, sq = fit_cell(sel, w, si, ph)
-                cells.append((wh, wv, err, sq, int(sel.sum())))
+                wh, wv, err, sg = fit_cell(sel, w, si, ph)
+                cells.append((wh, wv, err, sg, int(sel.sum())))
                 total += float(np.mean(err[[1, 5, 9, 13, 19]])) * sel.sum()  # 1, 3, 5, 7, 10 s
             score = total / max(sum(c[4] for c in cells if c), 1)
             if best is None or score < best[0]:
@@ -404,11 +414,16 @@ def fit_state_aware(data, prior_h: np.ndarray, prior_v: np.ndarray, min_points: 
         for ph, cell in enumerate(cells):
             if cell is None:
                 continue
-            wh, wv, err, sq, n = cell
-            w_h[si, ph], w_v[si, ph], rms[si, ph] = wh, wv, sq
-            report[key][("straight", "turning")[ph]] = {
-                "n": n, "mean_err_1_3_5_10_m": [float(err[i]) for i in (1, 5, 9, 19)]}
-    return {"w_h": w_h, "w_v": w_v, "rms_m": rms, "windows_s": chosen, "report": report}
+            wh, wv, err, sg, n = cell
+            w_h[si, ph], w_v[si, ph], sig[si, ph] = wh, wv, sg
+            fitted_sig[si, ph] = True
+            report[key][PHASES[ph]] = {"n": n, "mean_err_1_3_5_10_m": [float(err[i]) for i in (1, 5, 9, 19)]}
+    any_i = WEIGHT_KEYS.index("any")
+    for si in range(len(WEIGHT_KEYS)):
+        for ph in range(N_PHASES):
+            if not fitted_sig[si, ph] and fitted_sig[any_i, ph]:
+                sig[si, ph] = sig[any_i, ph]
+    return {"w_h": w_h, "w_v": w_v, "sigma_coef": sig, "windows_s": chosen, "report": report}
 
 
 # --------------------------------------------------------------------------- Adams
@@ -532,7 +547,7 @@ def run(args: argparse.Namespace) -> int:
     prior_h, prior_v = sa.DEFAULT_WEIGHTS
     fitted = fit_state_aware(data, prior_h, prior_v)
     for key, rep in fitted["report"].items():
-        for phase in ("straight", "turning"):
+        for phase in sa.PHASES:
             if phase in rep:
                 print(f"  state-aware {key:<8} {phase:<9} window {rep['window_s']:.1f} s, n {rep[phase]['n']:5d}, "
                       f"mean error 1/3/5/10 s " + " ".join(f"{e:.2f}" for e in rep[phase]["mean_err_1_3_5_10_m"]),
@@ -549,7 +564,7 @@ def run(args: argparse.Namespace) -> int:
         arrays[f"bp_{key}__rms_m"] = np.asarray(rms[key], dtype=float)
     arrays["sa__w_h"] = fitted["w_h"]
     arrays["sa__w_v"] = fitted["w_v"]
-    arrays["sa__rms_m"] = fitted["rms_m"]
+    arrays["sa__sigma_coef"] = fitted["sigma_coef"]
     for kind, tab in remaining.items():
         arrays[f"sa__remaining_{kind}_deg"] = np.asarray(tab, dtype=float)
     header = {"format": bpnet.PREDICTORS_FORMAT, "version": bpnet.PREDICTORS_VERSION,
@@ -561,6 +576,7 @@ def run(args: argparse.Namespace) -> int:
               "adams": adams,
               "state_aware": {"windows_s": fitted["windows_s"], "fade_s": 4.0, "orbit_min_turn_deg": 200.0,
                               "h_models": list(sa.H_MODELS), "v_models": list(sa.V_MODELS),
+                              "phases": list(sa.PHASES), "sigma_features": list(sa.SIGMA_FEATURES),
                               "weight_keys": list(sa.WEIGHT_KEYS), "report": fitted["report"]}}
     np.savez_compressed(out / "predictors.npz", **arrays)
     (out / "predictors.json").write_text(json.dumps(header, indent=1) + "\n")

@@ -2,8 +2,8 @@
 
 In: the vehicle's ``Track`` and the recognised flight state. Out: a ``PredictedPath``
 whose centres are a state- and horizon-dependent weighted combination of a few simple
-motion models, and whose ``sigma_m`` is a per-state, per-horizon training RMS error scaled
-by the vehicle's current fit residual and speed.
+motion models, and whose ``sigma_m`` is a spread fitted per state, turning phase and
+horizon from the vehicle's speed, turn rates and fit residual.
 
 The recognised state chooses the models' parameters and weights them:
 
@@ -27,10 +27,14 @@ The recognised state chooses the models' parameters and weights them:
 * Centre at horizon h: ``Σ_m w_h[state, phase, h, m] c_m(h)`` and likewise vertically,
   with weights summing to one, fitted on training flights (``uavmon train predictors``:
   least mean distance, the metric of formula (26)) per recognised state, turning phase
-  (straight or turning: the current turn rate, shrunk by its uncertainty, against
-  3 °/s) and horizon, and shipped in
-  ``monitor/models/predictors.npz``; without that file, ``DEFAULT_WEIGHTS`` below
-  (straight goes straight, turns end, orbits orbit).
+  (``turning_phase``: straight, turning, a turn ending, a turn starting) and horizon, and
+  shipped in ``monitor/models/predictors.npz``; without that file, ``DEFAULT_WEIGHTS``
+  below (straight goes straight, turns end, orbits orbit).
+* Spread: ``sigma(h)² = Σ_j b[state, phase, h, j] x_j`` over ``SIGMA_FEATURES`` (a
+  constant, (speed·|ω|)², speed², the fit residual², (speed·|ω_recent|)²), with
+  non-negative coefficients fitted by least squares to the squared training errors of
+  the same cell: a fast vehicle in a sharp turn, whose turn may end anywhere within the
+  horizon, gets a wider spread than a slow one in the same state.
 
 ``state_aware=False`` uses the weights fitted on every state together (the "without
 state recognition" variant measured by ``uavmon evaluate prediction``).
@@ -76,22 +80,30 @@ DEFAULT_WINDOWS_S = {"climb": 2.0, "level": 2.0, "circle": 4.0, "turn": 2.0, "de
 
 
 def _default_weights() -> tuple[np.ndarray, np.ndarray]:
-    """Untrained weights (states + any, phase straight/turning, H, models)."""
+    """Untrained weights (states + any, phases, H, models)."""
     n_s, n_h = len(WEIGHT_KEYS), len(WEIGHT_HORIZONS_S)
-    wh = np.zeros((n_s, 2, n_h, len(H_MODELS)))
-    wv = np.zeros((n_s, 2, n_h, len(V_MODELS)))
+    wh = np.zeros((n_s, N_PHASES, n_h, len(H_MODELS)))
+    wv = np.zeros((n_s, N_PHASES, n_h, len(V_MODELS)))
     for i, s in enumerate(WEIGHT_KEYS):
-        wh[i, 0, :, H_MODELS.index("cv")] = 1.0
         turning = {"circle": "orbit_rest", "turn": "ct_rest", "any": "ct"}.get(s, "ct_fade")
-        wh[i, 1, :, H_MODELS.index(turning)] = 1.0
+        for ph, model in enumerate(("cv", turning, "ct_recent", "ct_recent")):
+            wh[i, ph, :, H_MODELS.index(model)] = 1.0
         wv[i, :, :, V_MODELS.index("vz_fade" if s in ("climb", "descent", "any") else "vz")] = 1.0
     return wh, wv
 
 
+PHASES = ("straight", "turning", "ending", "starting")
+N_PHASES = len(PHASES)
+#: A turn is ending when the newest second turns less than this share of the window's rate.
+ENDING_RATIO = 0.4
+#: A turn is starting when the newest second turns faster than this while the window does not.
+STARTING_RATE_DEG_S = 6.0
 DEFAULT_WEIGHTS = _default_weights()
-#: RMS error (m) per horizon used as the spread shape when no trained table is shipped.
-DEFAULT_RMS_M = np.array([0.5 + 0.15 * h + 0.06 * h * h for h in WEIGHT_HORIZONS_S])
-N_PHASES = 2
+SIGMA_FEATURES = ("1", "(speed*omega)^2", "speed^2", "resid^2", "(speed*omega_recent)^2")
+#: Spread coefficients when no trained table is shipped: an RMS error growing with the
+#: horizon, plus the fit residual.
+DEFAULT_SIGMA_COEF = np.array([[(0.5 + 0.15 * h + 0.06 * h * h) ** 2, 0.0, 0.0, 1.0, 0.0]
+                               for h in WEIGHT_HORIZONS_S])
 
 
 # ------------------------------------------------------------------------- pure core
@@ -220,9 +232,21 @@ def effective_omega(k: Kinematics) -> float:
 
 
 def turning_phase(k: Kinematics) -> int:
-    """0 straight, 1 turning: the window's turn rate, shrunk by its uncertainty
-    (``effective_omega``), against ``TURNING_RATE_DEG_S`` (the level definition)."""
-    return int(abs(effective_omega(k)) >= math.radians(TURNING_RATE_DEG_S))
+    """Index in ``PHASES``: turning when the window's turn rate, shrunk by its uncertainty
+    (``effective_omega``), reaches ``TURNING_RATE_DEG_S`` (the level definition); of a
+    turn, *ending* when the newest second turns less than ``ENDING_RATIO`` of that (or the
+    other way); of straight flight, *starting* when the newest second already turns faster
+    than ``STARTING_RATE_DEG_S``. The classifier lags both changes by a window."""
+    w, wr = effective_omega(k), k.omega_recent
+    if abs(w) >= math.radians(TURNING_RATE_DEG_S):
+        return 2 if (wr * w <= 0.0 or abs(wr) < ENDING_RATIO * abs(w)) else 1
+    return 3 if abs(wr) >= math.radians(STARTING_RATE_DEG_S) else 0
+
+
+def sigma_features(k: Kinematics) -> np.ndarray:
+    """The regressors of the spread model (``SIGMA_FEATURES``)."""
+    v = k.speed_h
+    return np.array([1.0, (v * effective_omega(k)) ** 2, v * v, k.resid ** 2, (v * k.omega_recent) ** 2])
 
 
 def expected_remaining_deg(turned_deg: float, table: np.ndarray) -> float:
@@ -288,7 +312,7 @@ class StateAwarePredictor:
         self.use_reported_velocity = use_reported_velocity
         w_h, w_v = DEFAULT_WEIGHTS
         self.windows = dict(DEFAULT_WINDOWS_S)
-        rms = np.tile(DEFAULT_RMS_M, (len(WEIGHT_KEYS), N_PHASES, 1))
+        sig = np.tile(DEFAULT_SIGMA_COEF, (len(WEIGHT_KEYS), N_PHASES, 1, 1))
         self.fade_s, self.orbit_min_turn_deg = 4.0, 200.0
         self.remaining = dict(DEFAULT_REMAINING)
         self.trained = False
@@ -304,12 +328,12 @@ class StateAwarePredictor:
                 try:
                     w_h = arrays["sa__w_h"].astype(float)
                     w_v = arrays["sa__w_v"].astype(float)
-                    rms = arrays["sa__rms_m"].astype(float)
+                    sig = arrays["sa__sigma_coef"].astype(float)
                 except KeyError as e:
                     raise ModelFileError(f"{models['path']}: array {e.args[0]} missing") from e
                 want = (len(WEIGHT_KEYS), N_PHASES, len(WEIGHT_HORIZONS_S))
                 if (w_h.shape != want + (len(H_MODELS),) or w_v.shape != want + (len(V_MODELS),)
-                        or rms.shape != want):
+                        or sig.shape != want + (len(SIGMA_FEATURES),)):
                     raise ModelFileError(f"{models['path']}: state-aware weights have the wrong shape")
                 self.windows.update({k: float(v) for k, v in sa.get("windows_s", {}).items()})
                 for kind in ("turn", "circle"):
@@ -325,7 +349,7 @@ class StateAwarePredictor:
             self.fade_s = fade_s
         if orbit_min_turn_deg is not None:
             self.orbit_min_turn_deg = orbit_min_turn_deg
-        self.w_h, self.w_v, self.rms = w_h, w_v, rms
+        self.w_h, self.w_v, self.sigma_coef = w_h, w_v, sig
         self._wh_grid = np.asarray(WEIGHT_HORIZONS_S)
 
     def key(self, state: str) -> str:
@@ -337,22 +361,22 @@ class StateAwarePredictor:
 
     def _weights_at(self, key: str, phase: int, hs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         i = WEIGHT_KEYS.index(key)
-        w_h, w_v, rms = self.w_h[i, phase], self.w_v[i, phase], self.rms[i, phase]
+        w_h, w_v, sig = self.w_h[i, phase], self.w_v[i, phase], self.sigma_coef[i, phase]
         if len(hs) == len(self._wh_grid) and np.array_equal(hs, self._wh_grid):
-            return w_h, w_v, rms
+            return w_h, w_v, sig
         grid = self._wh_grid
 
         def interp(table: np.ndarray) -> np.ndarray:
             return np.stack([np.interp(hs, grid, table[:, m]) for m in range(table.shape[1])], axis=1)
 
-        return interp(w_h), interp(w_v), np.interp(hs, grid, rms)
+        return interp(w_h), interp(w_v), interp(sig)
 
     def predict(self, track: Track, state: str, horizons_s: np.ndarray) -> PredictedPath:
         hs = np.asarray(horizons_s, dtype=float)
         key = self.key(state)
         k = self.kinematics(track, state)
         horiz, vert = candidates(track, k, hs, self.fade_s, self.orbit_min_turn_deg, state, self.remaining)
-        w_h, w_v, rms = self._weights_at(key, turning_phase(k), hs)
+        w_h, w_v, sig = self._weights_at(key, turning_phase(k), hs)
         centres = combine(horiz, vert, w_h, w_v)
-        sigma = np.hypot(rms, k.resid)
+        sigma = np.sqrt(np.maximum(sig @ sigma_features(k), 0.01))
         return PredictedPath(hs, centres, sigma)

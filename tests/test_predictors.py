@@ -319,3 +319,33 @@ def test_predictions_for_the_first_half_do_not_change_when_the_log_is_cut():
         assert t_a == t_b
         for a, b in zip(row_a, row_b):
             assert np.array_equal(a, b)
+
+
+def _kin(omega_deg_s: float, recent_deg_s: float, speed: float = 15.0, se_deg_s: float = 0.2):
+    from plugins.kalman import Kinematics
+
+    return Kinematics(np.zeros(3), np.array([speed, 0.0, 0.0]), np.zeros(3), speed, 0.0,
+                      math.radians(omega_deg_s), 0.0, 0.0, 0.0, 0.5, 0.1, math.radians(se_deg_s),
+                      math.radians(recent_deg_s))
+
+
+@pytest.mark.parametrize("omega, recent, phase", [
+    (0.5, 0.8, "straight"), (12.0, 11.0, "turning"), (12.0, 2.0, "ending"), (12.0, -4.0, "ending"),
+    (1.0, 9.0, "starting"),
+    (4.0, 4.0, "straight"),  # a turn rate within twice its uncertainty is shrunk: wobble, not a turn
+])
+def test_turning_phases(omega, recent, phase):
+    from plugins.state_aware import PHASES, turning_phase
+
+    se = 3.0 if (omega, recent) == (4.0, 4.0) else 0.2
+    assert PHASES[turning_phase(_kin(omega, recent, se_deg_s=se))] == phase
+
+
+def test_state_aware_spread_widens_with_speed_times_turn_rate():
+    from plugins.state_aware import sigma_features
+
+    pred = StateAwarePredictor()
+    coef = pred.sigma_coef[0, 1]  # climb, turning: any trained cell
+    slow, fast = sigma_features(_kin(12.0, 12.0, speed=5.0)), sigma_features(_kin(12.0, 12.0, speed=25.0))
+    assert np.all(coef @ fast >= coef @ slow)
+    assert (coef @ fast)[-1] > (coef @ slow)[-1]
