@@ -122,6 +122,21 @@ def arc_matrix(omega: float, tau: float) -> np.ndarray:
     return np.array([[a, -b], [b, a]])
 
 
+def unwrap(p: np.ndarray) -> np.ndarray:
+    """``np.unwrap`` (period 2π) of a 1-D array: the same arithmetic without its generality,
+    which costs more than the work on the few dozen angles of a window."""
+    if len(p) < 2:
+        return np.array(p, dtype=float)
+    dd = np.diff(p)
+    ddmod = np.mod(dd + math.pi, 2.0 * math.pi) - math.pi
+    ddmod[(ddmod == -math.pi) & (dd > 0)] = math.pi
+    corr = ddmod - dd
+    corr[np.abs(dd) < math.pi] = 0.0
+    out = np.array(p, dtype=float)
+    out[1:] += np.cumsum(corr)
+    return out
+
+
 def arc_displacements(v_h: np.ndarray, omega: float, taus: np.ndarray) -> np.ndarray:
     """(H, 2) E–N displacements after ``taus`` of horizontal velocity ``v_h`` turning at ω."""
     x = omega * taus
@@ -497,7 +512,7 @@ def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_veloci
     theta = math.atan2(v[1], v[0])
     use = keep & (sp_series > 1.0)
     if sp > 1.0 and use.sum() >= 4:
-        heading = np.unwrap(np.arctan2(vels[use, 1], vels[use, 0]))
+        heading = unwrap(np.arctan2(vels[use, 1], vels[use, 0]))
         tu = tc[use]
         w = sp_series[use]
         # np.polynomial's polyfit weights the residuals by w (least squares of w·r), i.e.
@@ -548,7 +563,7 @@ def turning_episode(track: Track, omega: float, window_s: float = 40.0,
     nn = np.interp(grid, t, rows[:, 2])
     e0 = np.interp(grid - baseline_s, t, rows[:, 1])
     n0 = np.interp(grid - baseline_s, t, rows[:, 2])
-    heading = np.unwrap(np.arctan2(nn - n0, e - e0))
+    heading = unwrap(np.arctan2(nn - n0, e - e0))
     moving = np.hypot(e - e0, nn - n0) > 0.5
     rate = np.diff(heading) / step_s
     sign = 1.0 if omega > 0 else -1.0

@@ -42,7 +42,6 @@ state recognition" variant measured by ``uavmon evaluate prediction``).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from pathlib import Path
 
@@ -53,7 +52,7 @@ from monitor.messages import FLIGHT_STATES
 from monitor.protocols import PredictedPath
 from monitor.track import Track
 from plugins.bpnet import DEFAULT_MODEL_PATH, load_predictor_models
-from plugins.kalman import Kinematics, arc_displacements, estimate_kinematics, track_velocities
+from plugins.kalman import Kinematics, estimate_kinematics, track_velocities
 
 H_MODELS = ("cv", "ct", "ct_fade", "orbit", "ct_rest", "orbit_rest", "ct_recent")
 V_MODELS = ("vz", "vz_fade", "hold")
@@ -127,23 +126,39 @@ def fade_integral(taus: np.ndarray, fade_s: float) -> np.ndarray:
     return fade_s * (1.0 - np.exp(-taus / fade_s))
 
 
-def fading_arc(v_h: np.ndarray, omega: float, taus: np.ndarray, fade_s: float,
-               substeps: int = 4) -> np.ndarray:
-    """(H, 2) displacement of a horizontal velocity whose turn rate fades as ω e^{-τ/T}.
+def fading_arcs(v_h: np.ndarray, omegas: np.ndarray, taus: np.ndarray, fade_s: np.ndarray,
+                substeps: int = 4) -> np.ndarray:
+    """(K, H, 2) displacements of a horizontal velocity whose turn rate fades as ω_k e^{-τ/T_k}.
 
     The course is θ(τ) = θ₀ + ω T (1 − e^{-τ/T}); positions are integrated by the midpoint
-    rule on a grid ``substeps`` times finer than the horizons' spacing."""
-    speed = float(math.hypot(v_h[0], v_h[1]))
+    rule on a grid ``substeps`` times finer than the horizons' spacing, every arc at once."""
+    speed = math.hypot(v_h[0], v_h[1])
     theta0 = math.atan2(v_h[1], v_h[0])
     t_max = float(taus[-1])
     n = max(8, int(math.ceil(t_max / 0.5)) * substeps)
-    edges = np.linspace(0.0, t_max, n + 1)
-    mid = 0.5 * (edges[1:] + edges[:-1])
-    theta = theta0 + omega * fade_integral(mid, fade_s)
     dt = t_max / n
-    e = np.concatenate([[0.0], np.cumsum(speed * np.cos(theta) * dt)])
-    nn = np.concatenate([[0.0], np.cumsum(speed * np.sin(theta) * dt)])
-    return np.stack([np.interp(taus, edges, e), np.interp(taus, edges, nn)], axis=1)
+    mid = (np.arange(n) + 0.5) * dt
+    fade = np.asarray(fade_s, dtype=float)[:, None]
+    theta = theta0 + np.asarray(omegas, dtype=float)[:, None] * (fade * (1.0 - np.exp(-mid / fade)))
+    k = len(fade)
+    en = np.zeros((k, n + 1, 2))
+    np.cumsum(speed * dt * np.cos(theta), axis=1, out=en[:, 1:, 0])
+    np.cumsum(speed * dt * np.sin(theta), axis=1, out=en[:, 1:, 1])
+    x = np.clip(taus / dt, 0.0, n)  # linear interpolation on the uniform grid
+    i = np.minimum(x.astype(int), n - 1)
+    f = (x - i)[None, :, None]
+    return en[:, i] * (1.0 - f) + en[:, i + 1] * f
+
+
+def arcs(v_h: np.ndarray, omegas: np.ndarray, taus: np.ndarray) -> np.ndarray:
+    """(K, H, 2) displacements along circular arcs of constant turn rates ω_k (ω = 0: straight);
+    ``plugins.kalman.arc_displacements`` for several rates at once."""
+    x = np.asarray(omegas, dtype=float)[:, None] * taus[None, :]
+    small = np.abs(x) < 1e-4
+    safe = np.where(small, 1.0, np.asarray(omegas, dtype=float)[:, None])
+    a = np.where(small, taus * (1.0 - x * x / 6.0), np.sin(x) / safe)
+    b = np.where(small, taus * x / 2.0, (1.0 - np.cos(x)) / safe)
+    return np.stack([a * v_h[0] - b * v_h[1], b * v_h[0] + a * v_h[1]], axis=-1)
 
 
 def speed_by_course(speeds: np.ndarray, courses: np.ndarray) -> np.ndarray:
@@ -160,7 +175,7 @@ def speed_by_course(speeds: np.ndarray, courses: np.ndarray) -> np.ndarray:
 
 def orbit_path(track: Track, k: Kinematics, taus: np.ndarray, min_turn_rad: float,
                max_resid_m: float = 3.0, step_s: float = 0.25,
-               exit_after_rad: float = math.inf) -> tuple[np.ndarray, np.ndarray] | None:
+               exit_after_rad: float = math.inf, omega: float | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """(H, 2) positions along a circle fitted to the current turning episode, or None.
 
     Used once the vehicle has turned more than ``min_turn_rad`` in one sense: the
@@ -170,17 +185,19 @@ def orbit_path(track: Track, k: Kinematics, taus: np.ndarray, min_turn_rad: floa
     the angular rate), and the vehicle is moved along the circle at that speed, anchored
     to its current speed. Returns the orbit (H, 2) and the same orbit left along its
     tangent (straight, at the speed of the exit point) after ``exit_after_rad`` more turn.
+    ``omega`` overrides ``k.omega`` (the shrunk rate of ``effective_omega``).
     """
-    if abs(k.turned) < min_turn_rad or abs(k.omega) < math.radians(2.0):
+    omega = k.omega if omega is None else omega
+    if abs(k.turned) < min_turn_rad or abs(omega) < math.radians(2.0):
         return None
-    span_s = min(abs(k.turned), 2.0 * math.pi) / abs(k.omega)
+    span_s = min(abs(k.turned), 2.0 * math.pi) / abs(omega)
     rows = track.tail(min(span_s, 60.0))
     if len(rows) < 8:
         return None
     centre, radius, resid = fit_circle(rows[:, 1:3])
     if not (5.0 < radius < 400.0) or resid > max_resid_m:
         return None
-    sense = 1.0 if k.omega > 0 else -1.0
+    sense = 1.0 if omega > 0 else -1.0
     rel = k.p0[0:2] - centre
     phi = math.atan2(rel[1], rel[0])
     # Speed along the orbit: a + b cos θ + c sin θ, from the episode's velocities.
@@ -188,7 +205,7 @@ def orbit_path(track: Track, k: Kinematics, taus: np.ndarray, min_turn_rad: floa
     sp = np.hypot(vel[:, 0], vel[:, 1])
     ok = sp > 1.0
     coef = np.array([k.speed_h, 0.0, 0.0])
-    if ok.sum() >= 12 and span_s * abs(k.omega) > math.pi:
+    if ok.sum() >= 12 and span_s * abs(omega) > math.pi:
         coef = speed_by_course(sp[ok], np.arctan2(vel[ok, 1], vel[ok, 0]))
         if not (np.hypot(coef[1], coef[2]) < 0.8 * coef[0]):
             coef = np.array([k.speed_h, 0.0, 0.0])
@@ -274,20 +291,17 @@ def candidates(track: Track, k: Kinematics, taus: np.ndarray, fade_s: float = 4.
     the circle's is used in the circle state, the turn's otherwise."""
     rem = remaining or DEFAULT_REMAINING
     v_h = k.v[0:2]
-    k = dataclasses.replace(k, omega=effective_omega(k))
-    cv = k.p0[0:2] + taus[:, None] * v_h[None, :]
-    ct = k.p0[0:2] + arc_displacements(v_h, k.omega, taus)
-    ct_fade = k.p0[0:2] + fading_arc(v_h, k.omega, taus, fade_s)
+    p0 = k.p0[0:2]
+    omega = effective_omega(k)
+    const = p0 + arcs(v_h, np.array([0.0, omega, k.omega_recent]), taus)  # cv, ct, ct_recent
     to_come = math.radians(expected_remaining_deg(math.degrees(k.turned),
                                                   rem["circle" if state == "circle" else "turn"]))
-    if abs(k.omega) > 1e-3:
-        ct_rest = k.p0[0:2] + fading_arc(v_h, k.omega, taus, float(np.clip(to_come / abs(k.omega), 0.3, 60.0)))
-    else:
-        ct_rest = cv
-    orbits = orbit_path(track, k, taus, math.radians(orbit_min_turn_deg), exit_after_rad=to_come)
-    orbit, orbit_rest = orbits if orbits is not None else (ct, ct_rest)
-    ct_recent = k.p0[0:2] + arc_displacements(v_h, k.omega_recent, taus)
-    horiz = np.stack([cv, ct, ct_fade, orbit, ct_rest, orbit_rest, ct_recent])
+    rest_s = float(np.clip(to_come / abs(omega), 0.3, 60.0)) if abs(omega) > 1e-3 else fade_s
+    fading = p0 + fading_arcs(v_h, np.array([omega, omega]), taus, np.array([fade_s, rest_s]))
+    ct_fade, ct_rest = fading[0], (fading[1] if abs(omega) > 1e-3 else const[0])
+    orbits = orbit_path(track, k, taus, math.radians(orbit_min_turn_deg), exit_after_rad=to_come, omega=omega)
+    orbit, orbit_rest = orbits if orbits is not None else (const[1], ct_rest)
+    horiz = np.stack([const[0], const[1], ct_fade, orbit, ct_rest, orbit_rest, const[2]])
     u0, vz = k.p0[2], k.v[2]
     vert = np.stack([u0 + vz * taus, u0 + vz * fade_integral(taus, fade_s), np.full(len(taus), u0)])
     return horiz, vert
