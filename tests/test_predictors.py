@@ -349,3 +349,12 @@ def test_state_aware_spread_widens_with_speed_times_turn_rate():
     slow, fast = sigma_features(_kin(12.0, 12.0, speed=5.0)), sigma_features(_kin(12.0, 12.0, speed=25.0))
     assert np.all(coef @ fast >= coef @ slow)
     assert (coef @ fast)[-1] > (coef @ slow)[-1]
+
+
+def test_lean_unwrap_is_numpys():
+    from plugins.kalman import unwrap
+
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        p = np.concatenate([rng.uniform(-10.0, 10.0, rng.integers(0, 40)), [math.pi, -math.pi, 0.0]])
+        assert np.array_equal(unwrap(p), np.unwrap(p))
