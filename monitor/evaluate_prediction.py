@@ -183,6 +183,7 @@ class Records:
     radii: dict = field(default_factory=dict)
     sigma: dict = field(default_factory=dict)
     flight: list = field(default_factory=list)
+    velocity_reported: list = field(default_factory=list)  # False: the flight sent zero velocity
 
     def arrays(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -192,6 +193,7 @@ class Records:
             "state": np.asarray(self.state), "truth_state": np.asarray(self.truth_state),
             "seg_t_s": np.asarray(self.seg_t_s), "truth": np.asarray(self.truth).reshape(-1, len(self.horizons_s), 3),
             "now": np.asarray(self.now).reshape(-1, 3), "flight": np.asarray(self.flight),
+            "velocity_reported": np.asarray(self.velocity_reported, dtype=bool),
         }
         for v in self.variants:
             out[f"c:{v}"] = np.asarray(self.centres[v]).reshape(-1, len(self.horizons_s), 3)
@@ -288,6 +290,7 @@ def _collect_flights(flights, variants, stride_s, probability, calibration, prog
             rec.truth.append(truth_pos)
             rec.now.append(track.pos[-1].copy())
             rec.flight.append(fi)
+            rec.velocity_reported.append(not getattr(spec, "zero_velocity", False))
             for v in variants:
                 if v == DEFAULT_VARIANT:
                     path, radii = res.path, res.radii_m
@@ -369,6 +372,21 @@ def summarise(arr: dict[str, Any], hs: np.ndarray, variants: Iterable[str]) -> d
             ratios["best_single_baseline"] = best
             ratios["vs_best_5s"] = d_row["fde_5s"] / out["variants"][best]["fde_5s"]
             ratios["vs_best_3s"] = d_row["fde_3s"] / out["variants"][best]["fde_3s"]
+        # Where the ratio is won and lost: per link rate, with and without reported velocity.
+        by_link = {}
+        d_def, d_cv = displacement(arr, DEFAULT_VARIANT), displacement(arr, "constant_velocity")
+        for rate in np.unique(arr["rate_hz"]):
+            for rep in (True, False):
+                sel = (arr["rate_hz"] == rate) & (arr["velocity_reported"] == rep)
+                if sel.sum() < 50:
+                    continue
+                cell = {"n": int(sel.sum())}
+                for h in (3.0, 5.0):
+                    k = horizon_index(hs, h)
+                    ok = sel & np.isfinite(d_def[:, k])
+                    cell[f"vs_cv_{h:g}s"] = float(np.mean(d_def[ok, k]) / np.mean(d_cv[ok, k]))
+                by_link[f"{rate:g} Hz, velocity {'reported' if rep else 'zero'}"] = cell
+        ratios["by_link"] = by_link
         out["ratios"] = ratios
     return out
 
@@ -408,6 +426,9 @@ def format_table(summary: dict[str, Any]) -> str:
         if "vs_best_5s" in r:
             lines.append(f"default / best single baseline ({r['best_single_baseline']}): "
                          f"3 s {r['vs_best_3s']:.3f}, 5 s {r['vs_best_5s']:.3f}")
+        for link, cell in r.get("by_link", {}).items():
+            lines.append(f"  {link:<28} n {cell['n']:5d}: default / constant velocity "
+                         f"3 s {cell['vs_cv_3s']:.3f}, 5 s {cell['vs_cv_5s']:.3f}")
     lines += ["", "does state recognition help? (mu of formula (26), m; with / without):"]
     for base in ("bpnet", "adams", "state_aware"):
         if base in summary["variants"] and f"{base}_nostate" in summary["variants"]:
