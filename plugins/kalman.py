@@ -238,7 +238,41 @@ class _RowVelocityCheck:
 
 
 # --------------------------------------------------------------------------- filters
-class _KalmanBase:
+class _Noise:
+    """The measurement and start-up noise every filter here shares (position std ``pos_std_m``
+    horizontally, ``alt_std_m`` vertically, reported velocity ``vel_std_m_s``)."""
+
+    pos_std_m: float
+    alt_std_m: float
+    vel_std_m_s: float
+
+    def measurement(self, dim_x: int, with_vel: bool, repaired: bool) -> tuple[np.ndarray, np.ndarray]:
+        """``H`` and ``R`` for a position fix (and the reported velocity when it is used);
+        a repaired (interpolated) row counts as four times less certain."""
+        k = 4.0 if repaired else 1.0
+        r_pos = [self.pos_std_m ** 2 * k] * 2 + [self.alt_std_m ** 2 * k]
+        h = np.zeros((6 if with_vel else 3, dim_x))
+        h[0:3, 0:3] = np.eye(3)
+        if with_vel:
+            h[3:6, 3:6] = np.eye(3)
+            return h, np.diag(r_pos + [self.vel_std_m_s ** 2] * 3)
+        return h, np.diag(r_pos)
+
+    def initial(self, dim_x: int, row: np.ndarray, v: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """State and covariance of a filter started on ``row`` (velocity ``v`` if known)."""
+        x = np.zeros(dim_x)
+        x[0:3] = row[_POS]
+        p = np.zeros((dim_x, dim_x))
+        p[0:3, 0:3] = np.diag([self.pos_std_m ** 2] * 2 + [self.alt_std_m ** 2])
+        p[3:6, 3:6] = np.eye(3) * (self.vel_std_m_s ** 2 * 4 if v is not None else 25.0)
+        if v is not None:
+            x[3:6] = v
+        if dim_x == 9:
+            p[6:9, 6:9] = np.eye(3) * 4.0
+        return x, p
+
+
+class _KalmanBase(_Noise):
     """Shared machinery of the single-model filters: cursor, gating, restart."""
 
     name = "kalman"
@@ -265,30 +299,9 @@ class _KalmanBase:
     def noise(self, dt: float) -> np.ndarray:
         return cv_noise(dt, self.q_h, self.q_v)
 
-    def _r(self, with_vel: bool, repaired: bool) -> tuple[np.ndarray, np.ndarray]:
-        k = 4.0 if repaired else 1.0
-        r_pos = [self.pos_std_m ** 2 * k, self.pos_std_m ** 2 * k, self.alt_std_m ** 2 * k]
-        h = np.zeros((6 if with_vel else 3, self.dim_x))
-        h[0:3, 0:3] = np.eye(3)
-        if with_vel:
-            h[3:6, 3:6] = np.eye(3)
-            return h, np.diag(r_pos + [self.vel_std_m_s ** 2] * 3)
-        return h, np.diag(r_pos)
-
     def _start(self, row: np.ndarray, v: np.ndarray | None) -> None:
         kf = KalmanFilter(dim_x=self.dim_x, dim_z=3)
-        x = np.zeros(self.dim_x)
-        x[0:3] = row[_POS]
-        p = np.zeros((self.dim_x, self.dim_x))
-        p[0:3, 0:3] = np.diag([self.pos_std_m ** 2] * 2 + [self.alt_std_m ** 2])
-        if v is not None:
-            x[3:6] = v
-            p[3:6, 3:6] = np.eye(3) * self.vel_std_m_s ** 2 * 4
-        else:
-            p[3:6, 3:6] = np.eye(3) * 25.0
-        if self.dim_x == 9:
-            p[6:9, 6:9] = np.eye(3) * 4.0
-        kf.x, kf.P = x, p
+        kf.x, kf.P = self.initial(self.dim_x, row, v)
         self.kf = kf
         self.t_filter = float(row[0])
         self.rejections = 0
@@ -303,7 +316,7 @@ class _KalmanBase:
             self.kf.predict(F=self.transition(dt), Q=self.noise(dt))
             self.t_filter = float(row[0])
         z = row[_POS] if v is None else np.concatenate([row[_POS], v])
-        h, r = self._r(v is not None, bool(row[_REPAIRED] == 1.0))
+        h, r = self.measurement(self.dim_x, v is not None, bool(row[_REPAIRED] == 1.0))
         y = z - h @ self.kf.x
         s = h @ self.kf.P @ h.T + r
         nis = float(y @ np.linalg.solve(s, y))
@@ -665,7 +678,7 @@ class CoordinatedTurnPredictor:
 
 
 # ------------------------------------------------------------------------------- IMM
-class IMMPredictor:
+class IMMPredictor(_Noise):
     """filterpy ``IMMEstimator`` over CV, CA and coordinated turns at ±``turn_rate_deg_s``.
 
     All four models share the (p, v, a) state; the horizon prediction propagates each
@@ -706,25 +719,8 @@ class IMMPredictor:
                 out.append(n)
         return out
 
-    def _measurement(self, with_vel: bool, repaired: bool) -> tuple[np.ndarray, np.ndarray]:
-        k = 4.0 if repaired else 1.0
-        r_pos = [self.pos_std_m ** 2 * k] * 2 + [self.alt_std_m ** 2 * k]
-        h = np.zeros((6 if with_vel else 3, 9))
-        h[0:3, 0:3] = np.eye(3)
-        if with_vel:
-            h[3:6, 3:6] = np.eye(3)
-            return h, np.diag(r_pos + [self.vel_std_m_s ** 2] * 3)
-        return h, np.diag(r_pos)
-
     def _start(self, row: np.ndarray, v: np.ndarray | None) -> None:
-        x = np.zeros(9)
-        x[0:3] = row[_POS]
-        p = np.zeros((9, 9))
-        p[0:3, 0:3] = np.diag([self.pos_std_m ** 2] * 2 + [self.alt_std_m ** 2])
-        p[3:6, 3:6] = np.eye(3) * (self.vel_std_m_s ** 2 * 4 if v is not None else 25.0)
-        p[6:9, 6:9] = np.eye(3) * 4.0
-        if v is not None:
-            x[3:6] = v
+        x, p = self.initial(9, row, v)
         filters = []
         for _ in range(4):
             kf = KalmanFilter(dim_x=9, dim_z=3)
@@ -748,7 +744,7 @@ class IMMPredictor:
             self.imm.predict()
             self.t_filter = float(row[0])
         z = row[_POS] if v is None else np.concatenate([row[_POS], v])
-        h, r = self._measurement(v is not None, bool(row[_REPAIRED] == 1.0))
+        h, r = self.measurement(9, v is not None, bool(row[_REPAIRED] == 1.0))
         y = z - h @ self.imm.x
         s = h @ self.imm.P @ h.T + r
         if float(y @ np.linalg.solve(s, y)) > GATE_NIS[len(z)]:
