@@ -505,7 +505,7 @@ def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_veloci
     """
     rows = track.tail(window_s)
     n = len(rows)
-    dt = float(np.median(np.diff(rows[:, 0]))) if n >= 2 else 0.1
+    dt = float(rows[-1, 0] - rows[0, 0]) / (n - 1) if n >= 2 else 0.1  # the mean grid step
     if n < 5:
         p = rows[-1, 1:4].copy() if n else np.zeros(3)
         v, resid = fitted_velocity(rows[:, 0], rows[:, 1:4]) if n >= 3 else (np.zeros(3), 2.0)
@@ -589,21 +589,42 @@ def turning_episode(track: Track, omega: float, window_s: float = 40.0,
     return float(heading[-1] - heading[k] + lag) if k < len(ok) else float(lag)
 
 
+#: Least-squares solvers of recent designs, by (rows, degree, first time): the track is on a
+#: uniform grid, so successive windows share one design and its solver.
+_DESIGNS: dict[tuple[int, int, float], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _design(t: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
+    """The Vandermonde matrix of ``t`` and the solver ``(AᵀA + εI)⁻¹Aᵀ`` (cached)."""
+    key = (len(t), degree, round(float(t[0]), 3))
+    hit = _DESIGNS.get(key)
+    if hit is not None and np.allclose(hit[0], t, rtol=0.0, atol=1e-6):
+        return hit[1], hit[2]
+    a = np.vander(t, degree + 1, increasing=True)
+    solver = np.linalg.solve(a.T @ a + 1e-12 * np.eye(degree + 1), a.T)
+    if len(_DESIGNS) > 256:
+        _DESIGNS.clear()
+    _DESIGNS[key] = (t.copy(), a, solver)
+    return a, solver
+
+
 def robust_poly_fit(t: np.ndarray, pos: np.ndarray, degree: int = 2, min_threshold_m: float = 3.0,
                     passes: int = 2) -> tuple[np.ndarray, np.ndarray, float]:
     """Polynomial least squares of positions on time with glitch rejection (see
     ``robust_quadratic_fit``); coefficients (3, degree + 1), lowest order first."""
     keep = np.ones(len(t), dtype=bool)
-    a = np.vander(t, degree + 1, increasing=True)
+    a, solver = _design(t, degree)
     coef = np.zeros((degree + 1, 3))
     resid = 1.0
     eye = 1e-12 * np.eye(degree + 1)
     for _ in range(passes + 1):
         if keep.sum() < degree + 2:
             break
-        ak = a[keep] if not keep.all() else a
-        pk = pos[keep] if not keep.all() else pos
-        coef = np.linalg.solve(ak.T @ ak + eye, ak.T @ pk)
+        if keep.all():
+            coef = solver @ pos
+        else:
+            ak, pk = a[keep], pos[keep]
+            coef = np.linalg.solve(ak.T @ ak + eye, ak.T @ pk)
         d = a @ coef - pos
         r = np.sqrt(np.einsum("ij,ij->i", d, d))
         rk = r[keep]
