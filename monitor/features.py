@@ -186,6 +186,59 @@ def position_signals(pos: np.ndarray, velocity_hint=None) -> np.ndarray:
     return np.stack([along, across, rel[:, 2]], axis=1)
 
 
+def _first_after(t: np.ndarray, value: float) -> int:
+    """``np.searchsorted(t, value, side="right")`` for a sorted ``t`` whose tail is usually
+    the only part after ``value`` (a few new rows per update)."""
+    i = len(t)
+    stop = max(0, i - 8)
+    while i > stop and t[i - 1] > value:
+        i -= 1
+    if i == stop and i > 0 and t[i - 1] > value:
+        return int(np.searchsorted(t, value, side="right"))
+    return i
+
+
+def _position_signals_into(pos: np.ndarray, rel: np.ndarray, tmp: np.ndarray, out: np.ndarray) -> None:
+    """``position_signals(pos, pos[-1] - pos[-2])`` written into ``out[:, :3]`` (same
+    operations; ``rel`` (W, 3) and ``tmp`` (W,) are scratch)."""
+    np.subtract(pos, pos[0], out=rel)
+    d0, d1 = float(rel[-1, 0]), float(rel[-1, 1])
+    length = math.hypot(d0, d1)
+    if length < 1.0:
+        hint = (pos[-1] - pos[-2]) if len(pos) > 1 else (1.0, 0.0)
+        d0, d1 = float(hint[0]), float(hint[1])
+        length = math.hypot(d0, d1)
+        if length < 1e-6:
+            d0, d1, length = 1.0, 0.0, 1.0
+    ux, uy = d0 / length, d1 / length
+    e, n = rel[:, 0], rel[:, 1]
+    along, across = out[:, 0], out[:, 1]
+    np.multiply(e, ux, out=along)
+    np.multiply(n, uy, out=tmp)
+    along += tmp
+    np.multiply(n, ux, out=across)
+    np.multiply(e, uy, out=tmp)
+    across -= tmp
+    np.abs(across, out=across)
+    out[:, 2] = rel[:, 2]
+
+
+def _window_stats_into(signals: np.ndarray, out: np.ndarray) -> None:
+    """``window_stats(signals)`` written into ``out`` (S, 5), the same reductions."""
+    n = len(signals)
+    mx = np.maximum.reduce(signals, axis=0)
+    mn = np.minimum.reduce(signals, axis=0)
+    mean = np.add.reduce(signals, axis=0)
+    mean /= n                                   # = signals.mean(axis=0)
+    centred = signals - mean
+    out[:, 0] = mean
+    out[:, 1] = np.einsum("ij,ij->j", centred, centred)
+    out[:, 1] /= n
+    out[:, 2] = mx
+    out[:, 3] = mn
+    np.subtract(mx, mn, out=out[:, 4])
+
+
 def window_stats(signals: np.ndarray) -> np.ndarray:
     """Mean, variance, maximum, minimum, peak-to-valley of each column, signal-major.
 
@@ -310,6 +363,10 @@ class FeatureExtractor:
         self._att_est = None      # formula (4) state
         self._att_hist: deque[np.ndarray] = deque(maxlen=64)
         self._att_missing = False
+        # Scratch arrays of ``_vector`` (the window's signals, positions relative to its start).
+        self._sig = np.empty((_RING_ROWS, len(SIGNALS)))
+        self._rel = np.empty((_RING_ROWS, 3))
+        self._tmp = np.empty(_RING_ROWS)
 
     def _attitude(self, row: np.ndarray, step_s: float) -> np.ndarray:
         """Row with its missing attitude filled by formula (4), integrating the gyro from
@@ -339,7 +396,7 @@ class FeatureExtractor:
         if math.isnan(self._last_t):
             start = 0
         else:
-            start = int(np.searchsorted(t, self._last_t, side="right"))
+            start = _first_after(t, self._last_t)
             if start == 0 or t[start - 1] != self._last_t:
                 # The track restarted: a new window, but a short gap keeps the turn going.
                 keep_turn = self._turn if 0 < t[0] - self._last_t < TURN_BRIDGE_S else None
@@ -354,9 +411,10 @@ class FeatureExtractor:
         lag = baseline_steps(step)
         turn_lag = max(1, int(round(TURN_BASELINE_S / step)))
         att0, att1 = COL["roll_rad"], COL["yaw_rad"] + 1
+        buf = self._buf
         for k in range(start, n):
             cur = data[k]
-            r, p, y = cur[att0], cur[att0 + 1], cur[att0 + 2]
+            r, p, y = cur[att0:att1].tolist()
             if not (math.isfinite(r) and math.isfinite(p) and math.isfinite(y)):
                 cur = self._attitude(cur, step)
                 self._att_missing = True
@@ -370,36 +428,42 @@ class FeatureExtractor:
                     and len(self._att_hist) > lag:
                 mid = mid.copy()
                 mid[att0:att1] = self._att_hist[-1 - lag]
-            old = data[k - 2 * lag]
-            sig = row_signal(cur, mid, old, step, lag)
+            # Python floats: the same arithmetic as on numpy scalars, several times faster.
+            cur_l = cur.tolist()
+            sig = row_signal(cur_l, mid.tolist(), data[k - 2 * lag].tolist(), step, lag)
             back = min(k, turn_lag)
             if self._end == _RING_ROWS:
                 keep = self._end - self._begin
-                self._buf[:keep] = self._buf[self._begin:self._end]
+                buf[:keep] = buf[self._begin:self._end]
                 self._begin, self._end = 0, keep
-            rec = self._buf[self._end]
-            rec[0], rec[1], rec[2], rec[3] = t[k], cur[1], cur[2], cur[3]
-            rec[4:] = sig
+            buf[self._end] = [cur_l[0], cur_l[1], cur_l[2], cur_l[3], *sig]
             self._end += 1
-            far = data[k - back]
+            far = data[k - back, 1:3].tolist()
             Tb = back * step
-            self._turn.update(float(t[k]), (cur[1] - far[1]) / Tb, (cur[2] - far[2]) / Tb)
+            self._turn.update(cur_l[0], (cur_l[1] - far[0]) / Tb, (cur_l[2] - far[1]) / Tb)
         self._last_t = float(t[-1])
         horizon = self._last_t - self.window_s + 1e-6
-        times = self._buf[self._begin:self._end, 0]
-        self._begin += int(np.searchsorted(times, horizon, side="left"))
-        if self._end - self._begin < 2 or \
-                self._buf[self._end - 1, 0] - self._buf[self._begin, 0] < self.min_window_s - 1e-6:
+        # First row at or after the horizon (np.searchsorted 'left'); usually one step on.
+        begin, end = self._begin, self._end
+        while begin < end and buf[begin, 0] < horizon:
+            begin += 1
+        self._begin = begin
+        if end - begin < 2 or buf[end - 1, 0] - buf[begin, 0] < self.min_window_s - 1e-6:
             return None
         return self._vector()
 
     def _vector(self) -> np.ndarray:
+        """``window_stats`` of ``position_signals`` beside the row signals, plus
+        ``turned_deg``: the same operations, written into scratch arrays (no stacking)."""
         block = self._buf[self._begin:self._end]
-        rows = block[:, 4:]
-        pos = block[:, 1:4]
-        hint = pos[-1] - pos[-2] if len(pos) > 1 else None
-        sig = np.concatenate([position_signals(pos, hint), rows], axis=1)
-        return np.concatenate([window_stats(sig), [self._turn.turned_deg]])
+        w = len(block)
+        sig = self._sig[:w]
+        sig[:, 3:] = block[:, 4:]
+        _position_signals_into(block[:, 1:4], self._rel[:w], self._tmp[:w], sig)
+        out = np.empty(len(FEATURE_NAMES))
+        _window_stats_into(sig, out[:len(PAPER_FEATURES)].reshape(len(SIGNALS), len(STATS)))
+        out[len(PAPER_FEATURES)] = self._turn.turned_deg
+        return out
 
     @property
     def turned_deg(self) -> float:

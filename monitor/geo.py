@@ -10,7 +10,7 @@ frame that straddles the antimeridian stays continuous.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -30,14 +30,15 @@ class LocalFrame:
     lat0_deg: float
     lon0_deg: float
     alt0_m: float = 0.0
+    #: Meridional radius M and N·cos(lat0) at the origin (computed once).
+    _radii: tuple[float, float] = field(init=False, repr=False, compare=False)
 
-    @property
-    def _radii(self) -> tuple[float, float]:
+    def __post_init__(self) -> None:
         phi = math.radians(self.lat0_deg)
         s2 = math.sin(phi) ** 2
         n = WGS84_A_M / math.sqrt(1.0 - WGS84_E2 * s2)
         m = WGS84_A_M * (1.0 - WGS84_E2) / (1.0 - WGS84_E2 * s2) ** 1.5
-        return m, n * math.cos(phi)
+        object.__setattr__(self, "_radii", (m, n * math.cos(phi)))
 
     def to_enu(self, lat_deg, lon_deg, alt_m):
         """ENU metres of geodetic points (scalars or arrays broadcast together)."""
@@ -53,3 +54,9 @@ class LocalFrame:
         lat = self.lat0_deg + np.degrees(np.asarray(n_m, dtype=float) / m)
         lon = wrap_deg(self.lon0_deg + np.degrees(np.asarray(e_m, dtype=float) / ncos))
         return lat, lon, np.asarray(u_m, dtype=float) + self.alt0_m
+
+    def point_to_geodetic(self, e_m: float, n_m: float, u_m: float) -> tuple[float, float, float]:
+        """``to_geodetic`` of one point, in plain floats (the same operations)."""
+        m, ncos = self._radii
+        return (self.lat0_deg + math.degrees(n_m / m),
+                (self.lon0_deg + math.degrees(e_m / ncos) + 180.0) % 360.0 - 180.0, u_m + self.alt0_m)

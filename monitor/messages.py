@@ -136,24 +136,54 @@ def _clean(value: Any) -> Any:
     if isinstance(value, float):
         return None if not math.isfinite(value) else value
     if isinstance(value, (tuple, list)):
+        try:
+            if math.isfinite(sum(value)):  # all numbers and all finite (a path): as they are
+                return list(value)
+        except (TypeError, ValueError, OverflowError):  # strings, nested tuples, huge ints
+            pass
+        if value and isinstance(value[0], (tuple, list)):
+            try:
+                if math.isfinite(sum(map(sum, value))):  # rows of finite numbers (normals)
+                    return [list(v) for v in value]
+            except (TypeError, ValueError, OverflowError):
+                pass
         return [_clean(v) for v in value]
     if isinstance(value, dict):
         return {k: _clean(v) for k, v in value.items()}
     return value
 
 
+#: (attribute, wire key) of each message class, computed once per class.
+_WIRE_NAMES: dict[type, tuple[tuple[str, str], ...]] = {}
+_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False, check_circular=False)
+
+
+def _wire_names(cls: type) -> tuple[tuple[str, str], ...]:
+    names = _WIRE_NAMES.get(cls)
+    if names is None:
+        names = tuple((f.name, "t" if f.name == "t_s" else f.name) for f in dataclasses.fields(cls))
+        _WIRE_NAMES[cls] = names
+    return names
+
+
 def to_wire(message: Any) -> dict[str, Any]:
     """The JSON-ready dict of a message: ``t_s`` becomes ``t``, NaN becomes null."""
     out: dict[str, Any] = {"schema_version": SCHEMA_VERSION}
-    for f in dataclasses.fields(message):
-        name = "t" if f.name == "t_s" else f.name
-        out[name] = _clean(getattr(message, f.name))
+    for attr, key in _wire_names(message.__class__):
+        value = getattr(message, attr)
+        cls = value.__class__
+        if cls is float:
+            out[key] = value if value - value == 0.0 else None
+        elif cls is int or cls is str:
+            out[key] = value
+        else:
+            out[key] = _clean(value)
     return out
 
 
 def encode(message: Any) -> bytes:
     """UTF-8 JSON of ``to_wire(message)``."""
-    return json.dumps(to_wire(message), separators=(",", ":"), allow_nan=False).encode()
+    return _ENCODER.encode(to_wire(message)).encode()
 
 
 def from_wire(kind: str, payload: dict[str, Any]) -> Any:

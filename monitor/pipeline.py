@@ -34,6 +34,12 @@ log = logging.getLogger("uavmon.pipeline")
 #: Rows a track needs before the predictors are asked anything.
 MIN_ROWS = 3
 TRACK_CAPACITY = 600
+(_T, _E, _N, _U, _VE, _VN, _VU, _ROLL, _PITCH, _YAW, _PRESS, _GX, _GY, _GZ, _AX, _AY, _AZ) = (
+    COL[c] for c in ("t_s", "e_m", "n_m", "u_m", "ve_m_s", "vn_m_s", "vu_m_s", "roll_rad",
+                     "pitch_rad", "yaw_rad", "press_hpa", "gyro_x_rad_s", "gyro_y_rad_s",
+                     "gyro_z_rad_s", "acc_x_m_s2", "acc_y_m_s2", "acc_z_m_s2"))
+#: ``np.round`` multiplies by 10**decimals, rounds half to even and divides back.
+_ROUND_SCALE = np.array([[1e8], [1e8], [1e2], [1e2]])
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,41 +111,41 @@ class VehiclePipeline:
     def _step(self, sample: TelemetrySample) -> StepResult:
         track, frame = self.track, self.frame
         row = track.data[-1]
-        t = float(row[COL["t_s"]])
+        t = float(row[_T])
         clean = self._clean_sample(row, sample)
         state_name, confidence = self.classifier.classify(track)
         state = StateEstimate(self.vehicle_id, t, state_name, float(confidence))
         path = self.predictor.predict(track, state_name, self.horizons_s)
         radii = np.asarray(self.envelope.radii(path, state_name, track), dtype=float)
         normals = np.asarray(self.envelope.normals(track, path), dtype=float)
-        lat, lon, alt = frame.to_geodetic(path.centres_enu_m[:, 0], path.centres_enu_m[:, 1],
-                                          path.centres_enu_m[:, 2])
-        prediction = Prediction(
-            vehicle_id=self.vehicle_id, t_s=t, model=self.model_name, state=state_name,
-            horizons_s=tuple(float(h) for h in path.horizons_s),
-            lat_deg=tuple(np.round(lat, 8).tolist()), lon_deg=tuple(np.round(lon, 8).tolist()),
-            alt_m=tuple(np.round(alt, 2).tolist()), radii_m=tuple(np.round(radii, 2).tolist()),
-            normals_enu=tuple(tuple(n) for n in np.round(normals, 4).tolist()),
-            probability=self.cfg.pipeline.probability,
-        )
+        prediction = self._prediction(t, state_name, path, radii, normals)
         alerts: tuple[Alert, ...] = ()
         gm = self._geofence_monitor()
         if gm is not None:
             alerts = tuple(gm.update(t, frame, row[1:4].copy(), path, radii, clean))
         return StepResult(clean, state, prediction, path, radii, alerts)
 
+    def _prediction(self, t: float, state_name: str, path: PredictedPath, radii: np.ndarray,
+                    normals: np.ndarray) -> Prediction:
+        """The Prediction message: geodetic centres and radii rounded (lat/lon 8 decimals,
+        altitude and radii 2, normals 4) as ``np.round`` does, on one array at once."""
+        c = path.centres_enu_m
+        lat, lon, alt = self.frame.to_geodetic(c[:, 0], c[:, 1], c[:, 2])
+        geo = np.stack([lat, lon, alt, np.broadcast_to(radii, lat.shape)]) * _ROUND_SCALE
+        lat_l, lon_l, alt_l, radii_l = (np.rint(geo) / _ROUND_SCALE).tolist()
+        return Prediction(
+            vehicle_id=self.vehicle_id, t_s=t, model=self.model_name, state=state_name,
+            horizons_s=tuple(np.asarray(path.horizons_s, dtype=float).tolist()),
+            lat_deg=tuple(lat_l), lon_deg=tuple(lon_l), alt_m=tuple(alt_l), radii_m=tuple(radii_l),
+            normals_enu=tuple(map(tuple, np.round(normals, 4).tolist())),
+            probability=self.cfg.pipeline.probability,
+        )
+
     def _clean_sample(self, row: np.ndarray, raw: TelemetrySample) -> TelemetrySample:
-        lat, lon, alt = self.frame.to_geodetic(row[COL["e_m"]], row[COL["n_m"]], row[COL["u_m"]])
+        v = row.tolist()
         return TelemetrySample(
-            vehicle_id=self.vehicle_id, t_s=float(row[COL["t_s"]]),
-            lat_deg=float(lat), lon_deg=float(lon), alt_m=float(alt),
-            vn_m_s=float(row[COL["vn_m_s"]]), ve_m_s=float(row[COL["ve_m_s"]]),
-            vd_m_s=-float(row[COL["vu_m_s"]]),
-            roll_rad=float(row[COL["roll_rad"]]), pitch_rad=float(row[COL["pitch_rad"]]),
-            yaw_rad=float(row[COL["yaw_rad"]]), press_hpa=float(row[COL["press_hpa"]]),
-            gyro_x_rad_s=float(row[COL["gyro_x_rad_s"]]), gyro_y_rad_s=float(row[COL["gyro_y_rad_s"]]),
-            gyro_z_rad_s=float(row[COL["gyro_z_rad_s"]]),
-            acc_x_m_s2=float(row[COL["acc_x_m_s2"]]), acc_y_m_s2=float(row[COL["acc_y_m_s2"]]),
-            acc_z_m_s2=float(row[COL["acc_z_m_s2"]]),
-            time_boot_s=raw.time_boot_s, received_t_s=raw.received_t_s,
+            self.vehicle_id, v[_T], *self.frame.point_to_geodetic(v[_E], v[_N], v[_U]),
+            v[_VN], v[_VE], -v[_VU], v[_ROLL], v[_PITCH], v[_YAW], v[_PRESS],
+            v[_GX], v[_GY], v[_GZ], v[_AX], v[_AY], v[_AZ],
+            raw.time_boot_s, raw.received_t_s,
         )

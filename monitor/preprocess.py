@@ -247,42 +247,89 @@ def choose_nodes(times: list[float], newest: int, count: int = 4) -> list[int]:
 # ---------------------------------------------------------------------------------------
 
 class _Window:
-    """Sliding window of accepted residual vectors for the 3σ rule (running sums, O(1))."""
+    """Sliding window of accepted residual vectors for the 3σ rule (running sums, O(1)).
+
+    Values are sequences of ``width`` floats; the sums are kept as Python floats (the same
+    element-wise additions as numpy's, without its per-call cost on 3-element arrays)."""
 
     def __init__(self, width: int):
-        self.values: deque[np.ndarray] = deque()
+        self.values: deque = deque()
         self.width = width
-        self._sum = np.zeros(width)
-        self._sq = np.zeros(width)
+        self._sum = [0.0] * width
+        self._sq = [0.0] * width
+        self._appended = 0
 
-    def append(self, value: np.ndarray) -> None:
+    def append(self, value) -> None:
         self.values.append(value)
-        self._sum += value
-        self._sq += value * value
+        s, q = self._sum, self._sq
+        for i, v in enumerate(value):
+            s[i] += v
+            q[i] += v * v
         if len(self.values) > SIGMA_WINDOW:
             old = self.values.popleft()
-            self._sum -= old
-            self._sq -= old * old
-            self._appended = getattr(self, "_appended", 0) + 1
+            for i, v in enumerate(old):
+                s[i] -= v
+                q[i] -= v * v
+            self._appended += 1
             if self._appended % SIGMA_WINDOW == 0:  # shed accumulated rounding
-                arr = np.asarray(self.values)
-                self._sum, self._sq = arr.sum(axis=0), (arr * arr).sum(axis=0)
+                arr = np.asarray(self.values, dtype=float)
+                self._sum, self._sq = arr.sum(axis=0).tolist(), (arr * arr).sum(axis=0).tolist()
 
-    def bounds(self, k: float, floor: np.ndarray):
-        """``sigma_bounds`` of the window (the floors alone, doubled, while it fills)."""
+    def bounds(self, k: float, floor):
+        """``sigma_bounds`` of the window (the floors alone, doubled, while it fills), as
+        lists ``(low, high)``; ``floor`` holds one half-width floor per component."""
         n = len(self.values)
         if n < SIGMA_MIN_COUNT:
-            return -floor * 2.0, floor * 2.0
-        mean = self._sum / n
-        std = np.sqrt(np.maximum(self._sq / n - mean * mean, 0.0))
-        half = np.maximum(k * std, floor)
-        return mean - half, mean + half
+            return [-f * 2.0 for f in floor], [f * 2.0 for f in floor]
+        low, high = [], []
+        for s, q, f in zip(self._sum, self._sq, floor):
+            mean = s / n
+            half = max(k * math.sqrt(max(q / n - mean * mean, 0.0)), f)
+            low.append(mean - half)
+            high.append(mean + half)
+        return low, high
 
-    def rms(self) -> np.ndarray:
+    def rms(self) -> list[float]:
         n = len(self.values)
         if n < SIGMA_MIN_COUNT:
-            return np.full(self.width, np.nan)
-        return np.sqrt(np.maximum(self._sq / n, 0.0))
+            return [math.nan] * self.width
+        return [math.sqrt(max(q / n, 0.0)) for q in self._sq]
+
+
+def _inside(values, low, high, slack: float) -> bool:
+    """Every value within ``[low − slack, high + slack]`` (False for NaN)."""
+    for v, lo, hi in zip(values, low, high):
+        if not (v >= lo - slack and v <= hi + slack):
+            return False
+    return True
+
+
+def _finite(values) -> bool:
+    for v in values:
+        if not math.isfinite(v):
+            return False
+    return True
+
+
+def _newton_rows(tn: list[float], rows: list[list[float]], xs) -> list[list[float]]:
+    """``newton_eval(tn, newton_divided_differences(tn, rows), x)`` for each ``x`` in ``xs``,
+    on Python floats: the same operations in the same order (hence the same numbers),
+    without numpy's per-call cost on a 4 × 16 table."""
+    n = len(tn)
+    coef = [list(r) for r in rows]
+    for order in range(1, n):
+        for i in range(n - 1, order - 1, -1):
+            d = tn[i] - tn[i - order]
+            coef[i] = [(a - b) / d for a, b in zip(coef[i], coef[i - 1])]
+    out = []
+    last = coef[-1]
+    for x in xs:
+        r = last
+        for i in range(n - 2, -1, -1):
+            dx = x - tn[i]
+            r = [v * dx + c for v, c in zip(r, coef[i])]
+        out.append(r if r is not last else list(r))
+    return out
 
 
 class StreamingPreprocessor:
@@ -350,7 +397,7 @@ class StreamingPreprocessor:
         self._vel_trusted = True     # until the positions disagree with the velocity
         self._vel_mismatch = math.nan
         self._ab_pos = None          # position-only α-β tracker (trust check, fallback)
-        self._ab_vel = np.zeros(3)
+        self._ab_vel = [0.0, 0.0, 0.0]
         self._y = None               # smoothed e, n
         self._u = math.nan           # fused altitude
         self._zb_prev = math.nan
@@ -391,7 +438,7 @@ class StreamingPreprocessor:
             if 0 < dt <= self.max_gap_s:
                 self._intervals.append(dt)
                 if len(self._intervals) < RATE_WINDOW or self.counts.get("accepted", 0) % 5 == 0:
-                    self._nominal = float(np.median(self._intervals))
+                    self._nominal = _median(self._intervals)
         self._last_rx_t = t
 
     def _measured_step(self) -> float:
@@ -428,9 +475,9 @@ class StreamingPreprocessor:
         e, n, u = self._enu(frame, s.lat_deg, s.lon_deg, s.alt_m)
         yaw = s.yaw_rad
         if self._raw and math.isfinite(yaw):
-            prev = self._raw[-1][8]
+            prev = float(self._raw[-1][8])
             if math.isfinite(prev):
-                yaw = prev + float(wrap_pi(yaw - prev))
+                yaw = prev + ((yaw - prev + math.pi) % (2.0 * math.pi) - math.pi)  # wrap_pi
         return np.array([
             float(e), float(n), float(u),
             s.ve_m_s, s.vn_m_s, -s.vd_m_s,
@@ -441,23 +488,24 @@ class StreamingPreprocessor:
         ], dtype=float)
 
     # -- 3σ gates -----------------------------------------------------------------------
-    def _velocity_for(self, raw: np.ndarray) -> np.ndarray | None:
+    def _velocity_for(self, raw: np.ndarray) -> list[float] | None:
         """Trapezoid velocity between the last accepted sample and ``raw`` (trusted only)."""
         if not self._vel_trusted:
             return None
-        v0, v1 = self._raw[-1][3:6], raw[3:6]
-        if not (np.all(np.isfinite(v0)) and np.all(np.isfinite(v1))):
+        v0, v1 = self._raw[-1][3:6].tolist(), raw[3:6].tolist()
+        if not (_finite(v0) and _finite(v1)):
             return None
-        return 0.5 * (v0 + v1)
+        return [0.5 * (a + b) for a, b in zip(v0, v1)]
 
-    def _position_residual(self, raw: np.ndarray, t: float, velocity: np.ndarray | None) -> np.ndarray:
+    def _position_residual(self, raw: np.ndarray, t: float, velocity) -> list[float]:
         dt = t - self._times[-1]
         v = self._ab_vel if velocity is None else velocity
-        return raw[0:3] - (self._raw[-1][0:3] + v * dt)
+        return [p - (p0 + vi * dt)
+                for p, p0, vi in zip(raw[0:3].tolist(), self._raw[-1][0:3].tolist(), v)]
 
-    def _gate_position(self, raw: np.ndarray, t: float) -> tuple[bool, np.ndarray]:
+    def _gate_position(self, raw: np.ndarray, t: float) -> tuple[bool, list[float]]:
         dt = t - self._times[-1]
-        floor = np.array([self.position_floor_m, self.position_floor_m, self.altitude_floor_m])
+        floor = (self.position_floor_m, self.position_floor_m, self.altitude_floor_m)
         low, high = self._pos_window.bounds(self.sigma_k, floor)
         v_rep = self._velocity_for(raw)
         # A trapezoid of reported velocities is exact for constant acceleration, so only a
@@ -465,14 +513,14 @@ class StreamingPreprocessor:
         accel = 0.5 if v_rep is not None else self.accel_slack_m_s2
         slack = accel * dt * dt
         resid = self._position_residual(raw, t, v_rep)
-        ok = bool(np.all(resid >= low - slack) and np.all(resid <= high + slack))
+        ok = _inside(resid, low, high, slack)
         if not ok and len(self._times) < 10:
             # Warm-up: whether the reported velocity can be trusted is not known yet.
             if len(self._times) < 3:
-                return True, resid * 0.0
+                return True, [r * 0.0 for r in resid]
             alt = self._position_residual(raw, t, None)
             slack = self.accel_slack_m_s2 * dt * dt
-            if np.all(alt >= low - slack) and np.all(alt <= high + slack):
+            if _inside(alt, low, high, slack):
                 return True, alt
         return ok, resid
 
@@ -482,11 +530,11 @@ class StreamingPreprocessor:
         if math.isfinite(raw[9]) and j is not None:
             prev, dt = self._raw[j], t - self._times[j]
             dz = _baro_altitude(float(raw[9])) - _baro_altitude(float(prev[9]))
-            vu = raw[5] if math.isfinite(raw[5]) and self._vel_trusted else self._ab_vel[2]
-            r = np.array([dz - vu * dt])
-            low, high = self._press_window.bounds(self.sigma_k, np.array([2.0]))
+            vu = float(raw[5]) if math.isfinite(raw[5]) and self._vel_trusted else self._ab_vel[2]
+            r = dz - vu * dt
+            low, high = self._press_window.bounds(self.sigma_k, (2.0,))
             slack = self.accel_slack_m_s2 * dt * dt
-            if r[0] < low[0] - slack or r[0] > high[0] + slack:
+            if r < low[0] - slack or r > high[0] + slack:
                 if self._press_consistent(raw, t, low, high):
                     # Two outliers in a row that agree with each other: the reference was
                     # the odd one (e.g. a pressure held over from before a dropout).
@@ -497,14 +545,16 @@ class StreamingPreprocessor:
                     self._count("pressure_outlier")
             else:
                 self._press_rejected = None
-                self._press_window.append(r)
+                self._press_window.append((r,))
         j = self._last_valid(_GROUPS["att"])
-        if np.all(np.isfinite(raw[6:9])) and j is not None:
-            prev, dt = self._raw[j], t - self._times[j]
-            r = np.array(wrap_pi(raw[6:9] - prev[6:9]), dtype=float)
-            floor = np.full(3, 0.3 + 1.5 * dt)
-            low, high = self._att_window.bounds(self.sigma_k, floor)
-            if np.any(r < low) or np.any(r > high):
+        att = raw[6:9].tolist()
+        if j is not None and _finite(att):
+            prev, dt = self._raw[j][6:9].tolist(), t - self._times[j]
+            two_pi = 2.0 * math.pi
+            r = [(a - b + math.pi) % two_pi - math.pi for a, b in zip(att, prev)]  # wrap_pi
+            f = 0.3 + 1.5 * dt
+            low, high = self._att_window.bounds(self.sigma_k, (f, f, f))
+            if not _inside(r, low, high, 0.0):
                 raw[6:9] = math.nan
                 self._count("attitude_outlier")
             else:
@@ -547,25 +597,34 @@ class StreamingPreprocessor:
         """Index of the newest of the last 8 accepted samples whose ``group`` is finite."""
         a, b = group
         for j in range(len(self._raw) - 1, max(-1, len(self._raw) - 9), -1):
-            if np.all(np.isfinite(self._raw[j][a:b])):
+            if _finite(self._raw[j][a:b].tolist()):
                 return j
         return None
 
     # -- velocity trust / α-β tracker ------------------------------------------------------
     def _update_tracker(self, raw: np.ndarray, dt: float) -> None:
-        pos = raw[0:3]
+        vals = raw[0:6].tolist()
+        pos = vals[0:3]
         if self._ab_pos is None:
-            self._ab_pos = pos.copy()
+            self._ab_pos = pos
             return
         alpha, beta = 0.5, 0.15
-        pred = self._ab_pos + self._ab_vel * dt
-        innov = pos - pred
-        self._ab_pos = pred + alpha * innov
-        self._ab_vel = self._ab_vel + (beta / max(dt, 1e-3)) * innov
-        vrep = raw[3:6]
-        if np.all(np.isfinite(vrep)):
-            mismatch = float(np.linalg.norm(vrep[:2] - self._ab_vel[:2]))
-            speed = float(np.linalg.norm(self._ab_vel[:2]))
+        gain = beta / max(dt, 1e-3)
+        ab_pos, ab_vel = [], []
+        for p, p0, v0 in zip(pos, self._ab_pos, self._ab_vel):
+            pred = p0 + v0 * dt
+            innov = p - pred
+            ab_pos.append(pred + alpha * innov)
+            ab_vel.append(v0 + gain * innov)
+        self._ab_pos, self._ab_vel = ab_pos, ab_vel
+        vrep = vals[3:6]
+        if _finite(vrep):
+            # np.linalg.norm is sqrt(x·x) with BLAS's dot (fused multiply-add): the same
+            # call keeps the numbers identical.
+            d = np.array((vrep[0] - ab_vel[0], vrep[1] - ab_vel[1]))
+            w = np.array(ab_vel[:2])
+            mismatch = math.sqrt(d.dot(d))
+            speed = math.sqrt(w.dot(w))
             tol = 3.0 + 0.3 * speed
             g = 1.0 - math.exp(-dt / 2.0)
             self._vel_mismatch = mismatch if not math.isfinite(self._vel_mismatch) else (
@@ -644,7 +703,7 @@ class StreamingPreprocessor:
         return self._emit(t, track, gap_repaired)
 
     # -- grid -----------------------------------------------------------------------------
-    def _interpolate(self, grid_t: np.ndarray) -> np.ndarray:
+    def _interpolate(self, grid_t: list[float]) -> list[list[float]]:
         """Raw channels at ``grid_t`` by Newton cubics (§II-B.2) through accepted samples.
 
         Fast path: one table over all channels on the common nodes. A group with a blank
@@ -654,22 +713,24 @@ class StreamingPreprocessor:
         times, raws = self._times, self._raw
         newest = len(times) - 1
         if len(grid_t) == 1 and abs(grid_t[0] - times[newest]) < 1e-4:
-            return raws[newest][None, :].copy()
+            return [raws[newest].tolist()]
         lo = max(0, newest - NODE_HISTORY)
         idx = [lo + i for i in choose_nodes(times[lo:], newest - lo, 4)]
-        tn = np.array([times[i] for i in idx])
-        yn = np.array([raws[i] for i in idx])
-        xq = np.minimum(grid_t, tn[0])
+        tn = [times[i] for i in idx]
+        yn = [raws[i].tolist() for i in idx]
         if len(idx) == 1:
-            out = np.repeat(yn[:1], len(grid_t), axis=0)
+            out = [list(yn[0]) for _ in grid_t]
         else:
-            out = newton_eval(tn, newton_divided_differences(tn, yn), xq)
-        finite = np.isfinite(yn)
+            t0 = tn[0]
+            out = _newton_rows(tn, yn, [g if g < t0 else t0 for g in grid_t])
+        if all(_finite(y) for y in yn):
+            return out  # no blank value among the nodes (the usual case)
         for a, b in _GROUPS.values():
-            col = finite[:, a]
-            if col.all() or not col.any():
+            n_finite = sum(1 for y in yn if math.isfinite(y[a]))
+            if n_finite == len(yn) or n_finite == 0:
                 continue  # all valid, or absent from every node (stays NaN)
-            out[:, a:b] = self._interpolate_group(a, b, grid_t, lo)
+            for row, part in zip(out, self._interpolate_group(a, b, np.asarray(grid_t), lo).tolist()):
+                row[a:b] = part
         return out
 
     def _interpolate_group(self, a: int, b: int, grid_t: np.ndarray, lo: int) -> np.ndarray:
@@ -692,24 +753,24 @@ class StreamingPreprocessor:
         if self._grid_next > t + tol:
             return 0
         k = int(math.floor((t + tol - self._grid_next) / step)) + 1
-        grid_t = self._grid_next + step * np.arange(k)
-        self._grid_next = float(grid_t[-1] + step)
+        g0 = self._grid_next
+        grid_t = [g0 + step * i for i in range(k)]
+        self._grid_next = grid_t[-1] + step
         raw_rows = self._interpolate(grid_t)
         for g, raw in zip(grid_t, raw_rows):
             # Only rows strictly inside the interval that was bridged are repaired.
             repaired = gap_repaired and g < t - tol
-            track.append(self._smooth_row(float(g), raw, step, repaired))
+            track.append(self._smooth_row(g, raw, step, repaired))
         self._count("rows", k)
         if gap_repaired:
-            self._count("repaired", int(np.sum(grid_t < t - tol)))
+            self._count("repaired", sum(1 for g in grid_t if g < t - tol))
         return k
 
-    def _smooth_row(self, t: float, raw: np.ndarray, step: float, repaired: bool) -> np.ndarray:
+    def _smooth_row(self, t: float, raw: list[float], step: float, repaired: bool) -> list[float]:
         """Formula (1) on positions (about the velocity prediction), the fused altitude,
-        light adaptive smoothing of the attitude; other channels as interpolated."""
-        row = np.empty(len(COLUMNS))
-        row[0] = t
-        vals = raw.tolist()
+        light adaptive smoothing of the attitude; other channels as interpolated. The row
+        (``COLUMNS``) is a list of floats; ``Track.append`` stores it."""
+        vals = raw
         e, n = vals[0], vals[1]
         ve, vn = vals[3], vals[4]
         vel_ok = self._vel_trusted and math.isfinite(ve) and math.isfinite(vn) and math.isfinite(vals[5])
@@ -733,8 +794,7 @@ class StreamingPreprocessor:
             self._u = self._fuse_altitude(vals, step, vel_ok)
         if math.isfinite(vals[9]):
             self._zb_prev = _baro_altitude(vals[9])
-        row[1], row[2], row[3] = self._y[0], self._y[1], self._u
-        row[4:7] = raw[3:6]
+        row = [t, self._y[0], self._y[1], self._u, vals[3], vals[4], vals[5]]
         att = vals[6:9]
         if all(math.isfinite(a) for a in att):
             if self._att_y is not None:
@@ -742,12 +802,11 @@ class StreamingPreprocessor:
                 att = [y + _coefficient(abs(a - y), 0.05, m_att) * (a - y)
                        for a, y in zip(att, self._att_y)]
             self._att_y = att
-            row[7], row[8] = att[0], att[1]
-            row[9] = (att[2] + math.pi) % (2.0 * math.pi) - math.pi
+            row += (att[0], att[1], (att[2] + math.pi) % (2.0 * math.pi) - math.pi)
         else:
-            row[7:10] = math.nan
-        row[10:17] = raw[9:16]
-        row[17] = 1.0 if repaired else 0.0
+            row += (math.nan, math.nan, math.nan)
+        row += vals[9:16]
+        row.append(1.0 if repaired else 0.0)
         self._last_row = row
         return row
 
@@ -762,6 +821,14 @@ class StreamingPreprocessor:
         pred = self._u + vu * step
         m = _coefficient(abs(u_gps - pred), 3.0, m_min)
         return pred + m * (u_gps - pred)
+
+
+def _median(values) -> float:
+    """``np.median`` of a few floats (the middle one, or the mean of the two middle ones)."""
+    v = sorted(values)
+    n = len(v)
+    mid = n // 2
+    return float(v[mid]) if n % 2 else (v[mid - 1] + v[mid]) / 2
 
 
 def _coefficient(d: float, threshold: float, m_min: float, m_max: float = 1.0) -> float:

@@ -225,11 +225,9 @@ class Service:
         self.latencies_s.append(time.time() - received_t_s)
         self.processed += 1
         if self.writer and v.flight_id is not None:
-            w, fid = self.writer, v.flight_id
-            w.call("add_telemetry", fid, r.clean)
-            w.call("add_state", fid, r.state)
-            if r.prediction is not None:
-                w.call("add_prediction", fid, r.prediction, self.cfg.pipeline.stored_horizons_s)
+            # One queued call per update (telemetry, state and prediction rows together).
+            self.writer.add_update(v.flight_id, r.clean, r.state, r.prediction,
+                                   self.cfg.pipeline.stored_horizons_s)
 
     # ---- liveness --------------------------------------------------------------------
     def _summary(self, v: Vehicle) -> dict[str, int]:

@@ -183,25 +183,50 @@ def _f(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
 
+def _fs(values) -> list:
+    """``_f`` of each value; finite plain floats (nearly all) pass without a call."""
+    return [v if v.__class__ is float and v - v == 0.0 else _f(v) for v in values]
+
+
 def telemetry_row(flight_id: int, s: TelemetrySample) -> tuple:
-    return (flight_id, s.vehicle_id, _f(s.t_s), _f(s.lat_deg), _f(s.lon_deg), _f(s.alt_m),
-            _f(s.vn_m_s), _f(s.ve_m_s), _f(s.vd_m_s),
-            _f(s.roll_rad), _f(s.pitch_rad), _f(s.yaw_rad), _f(s.press_hpa),
-            _f(s.gyro_x_rad_s), _f(s.gyro_y_rad_s), _f(s.gyro_z_rad_s),
-            _f(s.acc_x_m_s2), _f(s.acc_y_m_s2), _f(s.acc_z_m_s2),
-            _f(s.time_boot_s), _f(s.received_t_s))
+    return (flight_id, s.vehicle_id, *_fs((
+        s.t_s, s.lat_deg, s.lon_deg, s.alt_m, s.vn_m_s, s.ve_m_s, s.vd_m_s,
+        s.roll_rad, s.pitch_rad, s.yaw_rad, s.press_hpa,
+        s.gyro_x_rad_s, s.gyro_y_rad_s, s.gyro_z_rad_s,
+        s.acc_x_m_s2, s.acc_y_m_s2, s.acc_z_m_s2,
+        s.time_boot_s, s.received_t_s)))
+
+
+#: (prediction horizons, stored horizons) → indices of the prediction's horizons to store.
+_STORED_INDEX: dict[tuple, tuple[int, ...]] = {}
+
+
+def _stored_indices(horizons_s: Sequence[float], horizons: Sequence[float] | None) -> tuple[int, ...]:
+    key = (tuple(horizons_s), None if horizons is None else tuple(horizons))
+    idx = _STORED_INDEX.get(key)
+    if idx is None:
+        idx = tuple(i for i, h in enumerate(horizons_s)
+                    if horizons is None or any(abs(h - k) <= HORIZON_MATCH_S for k in horizons))
+        if len(_STORED_INDEX) > 64:  # a few configurations per process, not unbounded
+            _STORED_INDEX.clear()
+        _STORED_INDEX[key] = idx
+    return idx
 
 
 def prediction_rows(flight_id: int, p: Prediction,
                     horizons: Sequence[float] | None) -> list[tuple]:
     """One row per horizon of ``p`` that matches one of ``horizons`` (all when None)."""
     rows = []
-    for i, h in enumerate(p.horizons_s):
-        if horizons is not None and not any(abs(h - k) <= HORIZON_MATCH_S for k in horizons):
-            continue
-        rows.append((flight_id, p.vehicle_id, _f(p.t_s), p.model, p.state, _f(h),
+    try:
+        idx = _stored_indices(p.horizons_s, horizons)
+    except TypeError:  # unhashable horizons (e.g. an array): match them here
+        idx = tuple(i for i, h in enumerate(p.horizons_s)
+                    if horizons is None or any(abs(h - k) <= HORIZON_MATCH_S for k in horizons))
+    t, probability, n_radii = _f(p.t_s), _f(p.probability), len(p.radii_m)
+    for i in idx:
+        rows.append((flight_id, p.vehicle_id, t, p.model, p.state, _f(p.horizons_s[i]),
                      _f(p.lat_deg[i]), _f(p.lon_deg[i]), _f(p.alt_m[i]),
-                     _f(p.radii_m[i]) if i < len(p.radii_m) else None, _f(p.probability)))
+                     _f(p.radii_m[i]) if i < n_radii else None, probability))
     return rows
 
 
@@ -304,7 +329,8 @@ class HistoryStore:
                 + len(self._alerts))
 
     def _maybe_flush(self) -> None:
-        if self.pending >= self.batch_size:
+        if (len(self._telemetry) + len(self._states) + len(self._predictions)
+                + len(self._alerts)) >= self.batch_size:
             self.flush()
 
     def open_flight(self, vehicle_id: int, source: str, started_t: float, *,
@@ -339,6 +365,16 @@ class HistoryStore:
         """One row per horizon of ``p.horizons_s`` found in ``horizons`` (within 1e-6 s);
         every horizon when ``horizons`` is None."""
         self._predictions.extend(prediction_rows(flight_id, p, horizons))
+        self._maybe_flush()
+
+    def add_update(self, flight_id: int, s: TelemetrySample, e: StateEstimate,
+                   p: Prediction | None, horizons: Sequence[float] | None = None) -> None:
+        """``add_telemetry``, ``add_state`` and (unless None) ``add_prediction`` of one
+        pipeline update at once (one queued call of the service's writer, not three)."""
+        self._telemetry.append(telemetry_row(flight_id, s))
+        self._states.append((flight_id, e.vehicle_id, _f(e.t_s), e.state, _f(e.confidence)))
+        if p is not None:
+            self._predictions.extend(prediction_rows(flight_id, p, horizons))
         self._maybe_flush()
 
     def add_alert(self, a: Alert, flight_id: int | None = None) -> None:
@@ -528,6 +564,7 @@ class HistoryStore:
 # --------------------------------------------------------------------------- the writer
 
 _STOP = object()
+_NO_KWARGS: dict = {}  # shared, never written: the queued calls without keyword arguments
 LOG_EVERY_S = 10.0
 
 
@@ -614,6 +651,13 @@ class StoreWriter:
         """Enqueue ``HistoryStore.<method>(*args)``; never blocks."""
         self._put(method, args, None)
 
+    def add_update(self, flight_id: int, sample: TelemetrySample, state: StateEstimate,
+                   prediction: Prediction | None, horizons: Sequence[float] | None = None) -> None:
+        """``HistoryStore.add_update`` as one queued call; when refused it counts as the
+        two or three calls (telemetry, state, prediction) it stands for."""
+        self._put("add_update", (flight_id, sample, state, prediction, horizons), None,
+                  weight=2 if prediction is None else 3)
+
     def open_flight(self, vehicle_id: int, source: str, started_t: float,
                     **kwargs: Any) -> concurrent.futures.Future:
         """A Future of the new flight's id (``asyncio.wrap_future`` to await it)."""
@@ -629,16 +673,16 @@ class StoreWriter:
         return future
 
     def _put(self, method: str, args: tuple, future: concurrent.futures.Future | None,
-             kwargs: dict | None = None) -> None:
+             kwargs: dict | None = None, weight: int = 1) -> None:
         if self._stopping or self._thread is None:
-            self.refused += 1
+            self.refused += weight
             if future is not None:
                 future.set_exception(ServiceError("history writer is not running"))
             return
         try:
-            self._queue.put_nowait((method, args, future, kwargs or {}))
+            self._queue.put_nowait((method, args, future, kwargs or _NO_KWARGS))
         except queue.Full:
-            self.refused += 1
+            self.refused += weight
             if future is not None:
                 future.set_exception(ServiceError("history writer queue full"))
 

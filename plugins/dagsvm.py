@@ -77,9 +77,17 @@ class PairSvm:
     platt_a: float
     platt_b: float
 
-    def decision(self, x: np.ndarray) -> float:
-        d2 = self.sv_sq - 2.0 * (self.sv @ x) + float(x @ x)
-        return float(self.coef @ np.exp(-self.gamma * np.maximum(d2, 0.0)) + self.intercept)
+    def decision(self, x: np.ndarray, x_sq: float | None = None) -> float:
+        """``f(x)``; ``x_sq`` is ``float(x @ x)`` when the caller already has it."""
+        # In place, in the order of ``sv_sq − 2·(sv·x) + ‖x‖²`` (same numbers, fewer arrays).
+        d2 = self.sv @ x
+        d2 *= 2.0
+        np.subtract(self.sv_sq, d2, out=d2)
+        d2 += float(x @ x) if x_sq is None else x_sq
+        np.maximum(d2, 0.0, out=d2)
+        d2 *= -self.gamma
+        np.exp(d2, out=d2)
+        return float(self.coef @ d2 + self.intercept)
 
     def decision_batch(self, x: np.ndarray) -> np.ndarray:
         d2 = self.sv_sq[None, :] - 2.0 * (x @ self.sv.T) + np.sum(x * x, axis=1)[:, None]
@@ -123,10 +131,11 @@ class StateModel:
         """Walk the DAG for one projected vector: (winner, confidence, [(i, j, f)…])."""
         remaining = list(range(len(FLIGHT_STATES)))
         path = []
+        y_sq = float(y @ y)
         while len(remaining) > 1:
             i, j = remaining[0], remaining[-1]
             svm = self.pairs[PAIR_INDEX[(i, j)]]
-            f = svm.decision(y)
+            f = svm.decision(y, y_sq)
             path.append((i, j, f))
             if f > 0:
                 remaining.pop(0)

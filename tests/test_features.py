@@ -72,6 +72,25 @@ def test_window_stats_by_hand():
     assert window_stats(sig) == pytest.approx([2, 2 / 3, 3, 1, 2, 20, 200 / 3, 30, 10, 20])
 
 
+def test_incremental_window_statistics_are_the_batch_ones_exactly():
+    """``FeatureExtractor``'s in-place statistics are ``window_stats`` of
+    ``position_signals`` bit for bit (the same reductions in the same order)."""
+    from monitor.features import _position_signals_into, _window_stats_into
+
+    rng = np.random.default_rng(3)
+    for w, scale in ((41, 30.0), (9, 0.2), (2, 5.0)):
+        pos = np.cumsum(rng.normal(0, scale, (w, 3)), axis=0)
+        rows = rng.normal(0, 3.0, (w, 12))
+        sig = np.empty((w, 15))
+        sig[:, 3:] = rows
+        _position_signals_into(pos, np.empty((w, 3)), np.empty(w), sig)
+        full = np.concatenate([position_signals(pos, pos[-1] - pos[-2]), rows], axis=1)
+        assert np.array_equal(sig, full)
+        out = np.empty((15, 5))
+        _window_stats_into(sig, out)
+        assert np.array_equal(out.reshape(-1), window_stats(full))
+
+
 def test_row_signals_by_hand():
     # Three rows 1 s apart: east 0 → 10 → 20 m, up 0 → 1 → 3 m.
     rows = np.zeros((3, len(COLUMNS)))
