@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import concurrent.futures
 import json
 import logging
 import signal
@@ -49,7 +50,7 @@ class _AlertStore:
     def __init__(self, writer: StoreWriter, flights: dict[int, int]):
         self._writer, self._flights = writer, flights
 
-    def add_alert(self, alert, flight_id: int | None = None) -> None:
+    def add_alert(self, alert, flight_id=None) -> None:
         self._writer.call("add_alert", alert, flight_id or self._flights.get(alert.vehicle_id))
 
 
@@ -59,12 +60,21 @@ class Vehicle:
     inbox: Inbox
     fuser: TelemetryFuser
     pipeline: VehiclePipeline | None = None
-    flight_id: int | None = None
+    #: The flight's id, or until the writer has opened it the Future of that id (the
+    #: writer resolves it itself, so the event loop never waits for the database).
+    flight_id: int | concurrent.futures.Future | None = None
     is_vehicle: bool | None = None  # None until its autopilot's HEARTBEAT arrives
     online: bool = False
     last_seen_s: float = 0.0
     counts: collections.Counter = field(default_factory=collections.Counter)
     task: asyncio.Task | None = None
+
+
+def _flight_number(flight_id) -> int:
+    """The flight id for a status message (0 while the writer has not opened it yet)."""
+    if isinstance(flight_id, concurrent.futures.Future):
+        return flight_id.result() if flight_id.done() and flight_id.exception() is None else 0
+    return flight_id or 0
 
 
 class Service:
@@ -155,9 +165,9 @@ class Service:
         fences = self.fences + self.fences_per_vehicle.get(v.system_id, [])
         v.pipeline = VehiclePipeline(v.system_id, self.cfg, fences)
         if self.writer:
-            v.flight_id = self.writer.open_flight(v.system_id, "live", t_s).result(timeout=5.0)
+            v.flight_id = self.writer.open_flight(v.system_id, "live", t_s)
             self.flights[v.system_id] = v.flight_id
-        log.info("vehicle %d discovered (flight %s)", v.system_id, v.flight_id)
+        log.info("vehicle %d discovered", v.system_id)
 
     async def _vehicle_task(self, v: Vehicle) -> None:
         while True:
@@ -242,7 +252,7 @@ class Service:
 
     def _publish_status(self, v: Vehicle) -> None:
         status = VehicleStatus(v.system_id, time.time(), "online" if v.online else "lost",
-                               v.flight_id or 0, self._summary(v))
+                               _flight_number(v.flight_id), self._summary(v))
         self.bus.publish("status", encode(status), v.system_id)
 
     async def _watchdog(self) -> None:
@@ -256,8 +266,8 @@ class Service:
             if periodic:
                 last_status = now
             for v in list(self.vehicles.values()):
-                if not v.is_vehicle:
-                    continue
+                if not v.is_vehicle or not v.last_seen_s:
+                    continue  # discovered, nothing handled yet: neither online nor lost
                 # Liveness from the inbox too: a busy pipeline must not make a vehicle "lost".
                 seen = max(v.last_seen_s, v.inbox.last_offer_s)
                 if v.online and now - seen > timeout:

@@ -660,7 +660,9 @@ class StoreWriter:
 
     def open_flight(self, vehicle_id: int, source: str, started_t: float,
                     **kwargs: Any) -> concurrent.futures.Future:
-        """A Future of the new flight's id (``asyncio.wrap_future`` to await it)."""
+        """A Future of the new flight's id (``asyncio.wrap_future`` to await it). Calls
+        queued after it may pass the Future itself as their flight id: the writer thread
+        runs them in order, so nobody has to wait for the id."""
         future: concurrent.futures.Future = concurrent.futures.Future()
         self._put("open_flight", (vehicle_id, source, started_t), future, kwargs)
         return future
@@ -742,6 +744,10 @@ class StoreWriter:
         method, args, future, kwargs = item
         before = store.dropped
         try:
+            if any(isinstance(a, concurrent.futures.Future) for a in args):
+                # A flight id still to come: its open_flight was queued (and so ran) first.
+                args = tuple(a.result(timeout=0) if isinstance(a, concurrent.futures.Future) else a
+                             for a in args)
             result = getattr(store, method)(*args, **kwargs)
         except Exception as e:  # noqa: BLE001 - a failed write must never stop the writer
             self._failed(e)

@@ -319,6 +319,23 @@ def test_the_writer_survives_a_full_disk(db_path, caplog):
     conn.close()
 
 
+def test_calls_may_name_a_flight_by_the_future_of_its_id(db_path):
+    """The service never waits on the event loop for a new flight's id."""
+    writer = StoreWriter(db_path, batch_size=10, flush_interval_s=0.05)
+    writer.start()
+    future = writer.open_flight(7, "live", T0)
+    for i in range(5):
+        writer.add_update(future, sample(T0 + i, vehicle=7), StateEstimate(7, T0 + i, "level", 0.9),
+                          prediction(T0 + i))
+    writer.call("add_alert", alert("warning", T0 + 4, "7:fence-a:1"), future)
+    writer.stop()
+    conn = sqlite3.connect(db_path)
+    fid = future.result(0)
+    assert conn.execute("SELECT count(*) FROM telemetry WHERE flight_id = ?", (fid,)).fetchone()[0] == 5
+    assert conn.execute("SELECT count(*) FROM alerts WHERE flight_id = ?", (fid,)).fetchone()[0] == 1
+    conn.close()
+
+
 def test_a_locked_database_is_counted_and_writing_resumes(db_path):
     HistoryStore(db_path).close()
     writer = StoreWriter(db_path, batch_size=10, flush_interval_s=0.05, busy_timeout_s=0.1)
