@@ -35,6 +35,11 @@ class ServiceConfig:
     #: Bound of each per-vehicle queue between MAVSDK's callbacks and the pipeline, in
     #: messages (about 50 a second per vehicle at 10 Hz); when full the oldest is dropped.
     queue_size: int = 64
+    #: When a vehicle's inbox holds several position updates at once (the worker fell
+    #: behind), all of them go into its track and history but only the newest is
+    #: classified, predicted, checked against the fences and published: alerts stay on the
+    #: freshest position instead of queueing behind stale ones. Counted as ``coalesced``.
+    coalesce_backlog: bool = True
     #: Seconds between two publications of the status of every vehicle.
     status_interval_s: float = 1.0
     log_level: str = "info"

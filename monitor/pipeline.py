@@ -88,14 +88,26 @@ class VehiclePipeline:
             self._geofence = GeofenceMonitor(self.vehicle_id, self.fences, self.cfg.alerts, self.cfg.geofence)
         return self._geofence
 
-    def process(self, sample: TelemetrySample) -> StepResult | None:
+    def _preprocess(self, sample: TelemetrySample) -> bool:
+        """Into the track; whether the track has a new row and enough of them."""
         if self.frame is None:
             self.frame = LocalFrame(sample.lat_deg, sample.lon_deg, sample.alt_m)
         try:
             added = self.preprocessor.update(sample, self.frame, self.track)
         except TelemetryRejected:
-            return None  # counted by the preprocessor itself
-        if not added or len(self.track) < MIN_ROWS:
+            return False  # counted by the preprocessor itself
+        return bool(added) and len(self.track) >= MIN_ROWS
+
+    def ingest(self, sample: TelemetrySample) -> TelemetrySample | None:
+        """Preprocessing only (a backlogged update, see ``service.coalesce_backlog``): the
+        cleaned sample, or None. The next ``process`` classifies and predicts on a track
+        that holds this row too."""
+        if not self._preprocess(sample):
+            return None
+        return self._clean_sample(self.track.data[-1], sample)
+
+    def process(self, sample: TelemetrySample) -> StepResult | None:
+        if not self._preprocess(sample):
             return None
         try:
             return self._step(sample)

@@ -88,6 +88,7 @@ class Service:
         self.latencies_s: collections.deque = collections.deque(maxlen=LATENCY_WINDOW)
         self.updates_in = 0  # position updates that reached a pipeline
         self.processed = 0  # updates published (the rest were rejected by preprocessing)
+        self.coalesced = 0  # backlogged updates tracked and stored, not predicted
         self.started = asyncio.Event()
         self._stop = asyncio.Event()
         # Fail on a bad plugin name or link now, with one line, rather than at the first vehicle.
@@ -183,6 +184,7 @@ class Service:
                 log.exception("vehicle %d: unexpected error", v.system_id)
 
     def _handle(self, v: Vehicle, items: list) -> None:
+        samples: list = []  # (sample, received t) of this batch, oldest first
         for t_s, component_id, name, fields_json in items:
             if component_id not in AUTOPILOT_COMPONENTS:
                 v.counts["non_autopilot_component"] += 1
@@ -213,6 +215,17 @@ class Service:
                 continue
             self._seen(v, t_s)
             self.updates_in += 1
+            samples.append((sample, t_s))
+        if not samples:
+            return
+        backlog = samples[:-1] if self.cfg.service.coalesce_backlog else []
+        for sample, _ in backlog:
+            clean = v.pipeline.ingest(sample)
+            v.counts["coalesced"] += 1
+            self.coalesced += 1
+            if clean is not None and self.writer and v.flight_id is not None:
+                self.writer.call("add_telemetry", v.flight_id, clean)
+        for sample, t_s in samples[len(backlog):]:
             result = v.pipeline.process(sample)
             if result is not None:
                 self._publish(v, result, t_s)
@@ -288,6 +301,7 @@ class Service:
             "vehicles": sorted(k for k, v in self.vehicles.items() if v.is_vehicle),
             "updates_in": self.updates_in,
             "processed": self.processed,
+            "coalesced": self.coalesced,
             "latency_p50_ms": 1e3 * pct(0.5), "latency_p99_ms": 1e3 * pct(0.99),
             "ingest": self.ingest.report(),
             "bus": self.bus.report() if self.bus is not None else {},

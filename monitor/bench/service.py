@@ -153,6 +153,8 @@ def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
         s.close()
     rep = [json.loads(r.read_text()) for r in reports if r.exists()]
     processed = sum(r["updates_in"] for r in rep)
+    predicted = sum(r["processed"] for r in rep)
+    coalesced = sum(r.get("coalesced", 0) for r in rep)
     lat50 = max((r["latency_p50_ms"] for r in rep), default=float("nan"))
     lat99 = max((r["latency_p99_ms"] for r in rep), default=float("nan"))
     inbox_drops = sum(c.get("inbox_dropped", 0) for r in rep for c in r["per_vehicle"].values())
@@ -164,6 +166,7 @@ def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
         "position_updates_sent_per_s": positions_sent / wall,
         "updates_processed_per_s": processed / wall,
         "processed_share": processed / max(1, positions_sent),
+        "updates_predicted_per_s": predicted / wall, "coalesced": coalesced,
         "predictions_received": sum(counts.values()),
         "latency_p50_ms": lat50, "latency_p99_ms": lat99,
         "mavsdk_callback_drops": mavsdk_drops, "inbox_drops": inbox_drops, "udp_buffer_drops": udp_drops,
@@ -179,7 +182,8 @@ def run(args: argparse.Namespace) -> int:
             rows.append(row)
             print(f"{n:4d} vehicles, {row['workers']} worker(s): served {row['served']}, "
                   f"{row['updates_processed_per_s']:7.0f}/{row['position_updates_sent_per_s']:7.0f} updates/s "
-                  f"({100 * row['processed_share']:.1f} %), latency p50 {row['latency_p50_ms']:6.1f} ms "
+                  f"({100 * row['processed_share']:.1f} %), predicted {row['updates_predicted_per_s']:.0f}/s "
+                  f"(coalesced {row['coalesced']}), latency p50 {row['latency_p50_ms']:6.1f} ms "
                   f"p99 {row['latency_p99_ms']:6.1f} ms, drops mavsdk {row['mavsdk_callback_drops']} "
                   f"inbox {row['inbox_drops']} udp {row['udp_buffer_drops']}, cpu {row['cpu_cores']:.2f} cores, "
                   f"rss {row['peak_rss_mb']:.0f} MB", flush=True)
