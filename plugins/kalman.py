@@ -598,7 +598,7 @@ def _design(t: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
     """The Vandermonde matrix of ``t`` and the solver ``(AᵀA + εI)⁻¹Aᵀ`` (cached)."""
     key = (len(t), degree, round(float(t[0]), 3))
     hit = _DESIGNS.get(key)
-    if hit is not None and np.allclose(hit[0], t, rtol=0.0, atol=1e-6):
+    if hit is not None and float(np.max(np.abs(hit[0] - t))) <= 1e-6:
         return hit[1], hit[2]
     a = np.vander(t, degree + 1, increasing=True)
     solver = np.linalg.solve(a.T @ a + 1e-12 * np.eye(degree + 1), a.T)
