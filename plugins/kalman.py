@@ -137,14 +137,21 @@ def unwrap(p: np.ndarray) -> np.ndarray:
     return out
 
 
-def arc_displacements(v_h: np.ndarray, omega: float, taus: np.ndarray) -> np.ndarray:
-    """(H, 2) E–N displacements after ``taus`` of horizontal velocity ``v_h`` turning at ω."""
-    x = omega * taus
+def arcs(v_h: np.ndarray, omegas: np.ndarray, taus: np.ndarray) -> np.ndarray:
+    """(K, H, 2) E–N displacements after ``taus`` of horizontal velocity ``v_h`` turning at
+    each of the rates ω_k (ω = 0: straight on)."""
+    omegas = np.asarray(omegas, dtype=float)[:, None]
+    x = omegas * taus[None, :]
     small = np.abs(x) < 1e-4
-    safe = np.where(small, 1.0, omega)
+    safe = np.where(small, 1.0, omegas)
     a = np.where(small, taus * (1.0 - x * x / 6.0), np.sin(x) / safe)
     b = np.where(small, taus * x / 2.0, (1.0 - np.cos(x)) / safe)
-    return np.stack([a * v_h[0] - b * v_h[1], b * v_h[0] + a * v_h[1]], axis=1)
+    return np.stack([a * v_h[0] - b * v_h[1], b * v_h[0] + a * v_h[1]], axis=-1)
+
+
+def arc_displacements(v_h: np.ndarray, omega: float, taus: np.ndarray) -> np.ndarray:
+    """(H, 2) E–N displacements after ``taus`` of horizontal velocity ``v_h`` turning at ω."""
+    return arcs(v_h, np.array([omega]), taus)[0]
 
 
 def fitted_velocity(t: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, float]:

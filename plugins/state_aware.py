@@ -52,7 +52,7 @@ from monitor.messages import FLIGHT_STATES
 from monitor.protocols import PredictedPath
 from monitor.track import Track
 from plugins.bpnet import DEFAULT_MODEL_PATH, load_predictor_models
-from plugins.kalman import Kinematics, estimate_kinematics, track_velocities
+from plugins.kalman import Kinematics, arcs, estimate_kinematics, track_velocities
 
 H_MODELS = ("cv", "ct", "ct_fade", "orbit", "ct_rest", "orbit_rest", "ct_recent")
 V_MODELS = ("vz", "vz_fade", "hold")
@@ -148,17 +148,6 @@ def fading_arcs(v_h: np.ndarray, omegas: np.ndarray, taus: np.ndarray, fade_s: n
     i = np.minimum(x.astype(int), n - 1)
     f = (x - i)[None, :, None]
     return en[:, i] * (1.0 - f) + en[:, i + 1] * f
-
-
-def arcs(v_h: np.ndarray, omegas: np.ndarray, taus: np.ndarray) -> np.ndarray:
-    """(K, H, 2) displacements along circular arcs of constant turn rates ω_k (ω = 0: straight);
-    ``plugins.kalman.arc_displacements`` for several rates at once."""
-    x = np.asarray(omegas, dtype=float)[:, None] * taus[None, :]
-    small = np.abs(x) < 1e-4
-    safe = np.where(small, 1.0, np.asarray(omegas, dtype=float)[:, None])
-    a = np.where(small, taus * (1.0 - x * x / 6.0), np.sin(x) / safe)
-    b = np.where(small, taus * x / 2.0, (1.0 - np.cos(x)) / safe)
-    return np.stack([a * v_h[0] - b * v_h[1], b * v_h[0] + a * v_h[1]], axis=-1)
 
 
 def speed_by_course(speeds: np.ndarray, courses: np.ndarray) -> np.ndarray:
