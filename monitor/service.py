@@ -6,7 +6,8 @@ Out: every accepted update on the Zenoh bus (``monitor.bus``), in the history da
 the configured sink plugins.
 
 One asyncio task per vehicle drains its inbox, converts at the boundary
-(``monitor.convert``) and runs its ``VehiclePipeline``; a watchdog marks vehicles lost
+(``monitor.convert``) and runs its ``VehiclePipeline`` (when the batch holds several
+position updates, only the newest is predicted: ``service.coalesce_backlog``); a watchdog marks vehicles lost
 after ``service.heartbeat_timeout_s`` without a heartbeat or a position, publishes their
 status and forgets their stale prediction. A vehicle that comes back continues the same
 flight record (its track window restarts after the gap). SIGTERM / SIGINT flush the
