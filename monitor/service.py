@@ -1,14 +1,14 @@
 """``uavmon run``: the asyncio service around the numeric core.
 
 In: MAVLink through ``monitor.ingest`` (one MAVSDK instance, one ``Inbox`` per system).
-Out: every accepted update on the Zenoh bus (``monitor.bus``), in the history database
+Out: the accepted updates on the Zenoh bus (``monitor.bus``), in the history database
 (``monitor.store.StoreWriter``, the one batching writer thread) and, for alerts, through
 the configured sink plugins.
 
 One asyncio task per vehicle drains its inbox, converts at the boundary
 (``monitor.convert``) and runs its ``VehiclePipeline`` (when the batch holds several
-position updates, only the newest is predicted: ``service.coalesce_backlog``); a watchdog marks vehicles lost
-after ``service.heartbeat_timeout_s`` without a heartbeat or a position, publishes their
+position updates, only the newest is predicted: ``service.coalesce_backlog``); a watchdog
+marks vehicles lost after ``service.heartbeat_timeout_s`` without a heartbeat or a position, publishes their
 status and forgets their stale prediction. A vehicle that comes back continues the same
 flight record (its track window restarts after the gap). SIGTERM / SIGINT flush the
 database and exit.
