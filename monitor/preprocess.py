@@ -72,7 +72,7 @@ import numpy as np
 from .errors import ConfigError, TelemetryRejected
 from .geo import LocalFrame
 from .messages import TelemetrySample
-from .track import COLUMNS, Track
+from .track import Track
 
 #: Samples whose intervals give the link rate (median).
 RATE_WINDOW = 15
