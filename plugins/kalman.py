@@ -154,6 +154,88 @@ def arc_displacements(v_h: np.ndarray, omega: float, taus: np.ndarray) -> np.nda
     return arcs(v_h, np.array([omega]), taus)[0]
 
 
+def _arc_columns(tau: np.ndarray, w: float) -> tuple[np.ndarray, np.ndarray]:
+    """``∫₀^τ R(wu) du = [[a, −b], [b, a]]``: the columns a, b (series near w = 0)."""
+    wt = w * tau
+    if abs(w) < 1e-3:
+        return tau * (1.0 - wt * wt / 6.0), tau * wt / 2.0
+    return np.sin(wt) / w, (1.0 - np.cos(wt)) / w
+
+
+def arc_fit(tc: np.ndarray, pos_h: np.ndarray, omega: float, iterations: int = 3,
+            max_turn_rate: float = math.radians(40.0)) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Least-squares constant-turn arc through (N, 2) E–N positions at times ``tc`` (≤ 0,
+    newest last): ``p(τ) = p₀ + ∫₀^τ R(ωu) du · v₀``, solved for the newest position p₀,
+    velocity v₀ and turn rate ω by Gauss–Newton from ``omega``. Returns (p₀, v₀, ω, RMS).
+
+    Its velocity is steadier than a quadratic's end slope (one parameter fewer per axis
+    pair) and, unlike a line's, does not lag in a steady turn."""
+    tau = np.asarray(tc, dtype=float)
+    e, n = pos_h[:, 0], pos_h[:, 1]
+    w = float(omega)
+    a, b = _arc_columns(tau, w)
+    # The linear problem at the given ω: p₀ and v₀ from the 4×4 normal equations.
+    jac = np.zeros((2, len(tau), 5))
+    jac[0, :, 0] = 1.0
+    jac[1, :, 1] = 1.0
+    y = np.concatenate([e, n])
+    x = np.zeros(5)
+    for it in range(iterations + 1):
+        jac[0, :, 2], jac[0, :, 3] = a, -b
+        jac[1, :, 2], jac[1, :, 3] = b, a
+        if it == 0:
+            j4 = jac[:, :, :4].reshape(-1, 4)
+            x[:4] = np.linalg.solve(j4.T @ j4 + 1e-9 * np.eye(4), j4.T @ y)
+            x[4] = w
+            continue
+        wt = w * tau
+        if abs(w) < 1e-3:
+            da, db = -w * tau ** 3 / 3.0, tau * tau / 2.0 - w * w * tau ** 4 / 8.0
+        else:
+            da, db = (tau * np.cos(wt) - a) / w, (tau * np.sin(wt) - b) / w
+        jac[0, :, 4] = da * x[2] - db * x[3]
+        jac[1, :, 4] = db * x[2] + da * x[3]
+        j5 = jac.reshape(-1, 5)
+        r = y - j5[:, :4] @ x[:4]
+        step = np.linalg.solve(j5.T @ j5 + 1e-9 * np.eye(5), j5.T @ r)
+        x += step
+        w = x[4] = float(np.clip(x[4], -max_turn_rate, max_turn_rate))
+        a, b = _arc_columns(tau, w)
+        if abs(step[4]) < 1e-5:
+            break
+    fe = x[0] + a * x[2] - b * x[3] - e
+    fn = x[1] + b * x[2] + a * x[3] - n
+    return x[0:2].copy(), x[2:4].copy(), w, float(np.sqrt(np.mean(fe * fe + fn * fn)))
+
+
+#: Span (s) of body rates averaged for the turn rate of now.
+BODY_RATE_S = 0.35
+_ROLL, _PITCH = COL["roll_rad"], COL["pitch_rad"]
+_GYRO_Y, _GYRO_Z = COL["gyro_y_rad_s"], COL["gyro_z_rad_s"]
+
+
+def body_turn_rate(rows: np.ndarray, tc: np.ndarray, omega: float) -> float | None:
+    """Turn rate now (rad/s, counter-clockwise) from the body rates and attitude of the
+    newest ``BODY_RATE_S`` (at least the newest row): the Euler yaw rate ``ψ̇ = (q sin φ + r cos φ)/cos θ``, negated
+    (ψ is clockwise). It has none of the lag of a rate fitted to the course.
+
+    The heading is not the course: it only stands for it when, over the window, the
+    heading turned like the course (``omega``) did, as when the vehicle faces where it
+    flies (a fixed-wing, a multicopter whose yaw follows its course). Otherwise — a
+    camera drone yawing on its own, no IMU — None."""
+    att = rows[:, [_ROLL, _PITCH, _GYRO_Y, _GYRO_Z]]
+    ok = np.isfinite(att).all(axis=1) & (np.abs(att[:, 1]) < 1.2)
+    if ok.sum() < 3:
+        return None
+    phi, th, q, r = att[ok].T
+    yaw_rate = -(q * np.sin(phi) + r * np.cos(phi)) / np.cos(th)
+    if abs(float(np.mean(yaw_rate)) - omega) > max(math.radians(6.0), 0.5 * abs(omega)):
+        return None
+    t_ok = tc[ok]
+    newest = t_ok >= min(-BODY_RATE_S, float(t_ok[-1]))  # at a low rate, the newest row alone
+    return float(np.mean(yaw_rate[newest]))
+
+
 def fitted_velocity(t: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, float]:
     """Slope of a least-squares line through positions and the RMS residual (m)."""
     if len(t) < 3:
@@ -437,6 +519,7 @@ class Kinematics:
     dt: float
     omega_se: float = 0.0  # standard error of omega (rad/s) from the heading fit's residuals
     omega_recent: float = 0.0  # turn rate over the newest RECENT_OMEGA_S only (responsive, noisier)
+    omega_now: float = 0.0  # the body rates' turn rate of the newest BODY_RATE_S (else omega_recent)
 
 
 def local_slope_velocity(t: np.ndarray, pos: np.ndarray, half_window: int = 4) -> np.ndarray:
@@ -504,11 +587,12 @@ def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_veloci
     """Position, velocity, course, turn rate and their rates over the last ``window_s``.
 
     Position: a robust (glitch rejecting) quadratic fit at the newest row. Velocity: the
-    reported one when it agrees with the positions, else the fit's. Turn rate: the slope
+    reported one when it agrees with the positions; else position, velocity and turn rate
+    come from ``arc_fit`` through the kept positions. Turn rate: the slope
     of a speed-weighted line through the course angles of the window's velocities
     (unbiased for a steady turn, unlike the curvature of a position quadratic); its
     rate ``omega_dot`` from the curvature of a quadratic through them (``with_rates``;
-    otherwise 0, which saves a fit).
+    otherwise 0, which saves a fit). ``omega_now``: ``body_turn_rate``, else ``omega_recent``.
     """
     rows = track.tail(window_s)
     n = len(rows)
@@ -560,9 +644,18 @@ def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_veloci
         if with_rates:
             sc = weighted_polyfit(tu, sp_series[use], np.ones(len(tu)), 1)
             a_long = float(sc[1])
+    if not reported and keep.sum() >= 5 and sp > 1.0:
+        # No usable reported velocity: a turning arc through the positions (five parameters
+        # where a quadratic has six, so a steadier end slope; a line's lags in a turn).
+        p0[0:2], v[0:2], omega, _ = arc_fit(tc[keep], rows[keep, 1:3], omega, max_turn_rate=wmax)
+        sp = float(math.hypot(v[0], v[1]))
+        theta = math.atan2(v[1], v[0])
+    omega_now = body_turn_rate(rows, tc, omega)
+    if omega_now is None:
+        omega_now = omega_recent
     turned = turning_episode(track, omega, turn_window_s) if abs(omega) > math.radians(2.0) else 0.0
     return Kinematics(p0, v, acc, sp, theta, omega, a_long, omega_dot, turned, resid, dt, omega_se,
-                      omega_recent)
+                      omega_recent, omega_now)
 
 
 def turning_episode(track: Track, omega: float, window_s: float = 40.0,

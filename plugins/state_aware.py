@@ -21,17 +21,21 @@ The recognised state chooses the models' parameters and weights them:
   The expected remaining turn is a table learnt from the total turns of the training
   flights' turn and circle manoeuvres (``remaining_table``); the recognised state picks
   the circle's table or the turn's; ``ct_recent``: the turn rate of the newest second
-  only held (it sees a turn begin or end first, with more noise).
+  of the course held; ``ct_now``: the turn rate of now held (``omega_now``: from the
+  body rates where the heading turns with the course, which sees a turn begin or end
+  before the course does, else the newest second's); ``ct_now_fade`` and
+  ``ct_recent_fade``: those two fading within ``QUICK_FADE_S`` (a turn rolling out).
 * Vertical candidates: ``vz`` (the current vertical speed held), ``vz_fade`` (fading
   with ``fade_s``), ``hold`` (level off now).
 * Centre at horizon h: ``Σ_m w_h[state, phase, h, m] c_m(h)`` and likewise vertically,
   with weights summing to one, fitted on training flights (``uavmon train predictors``:
   least mean distance, the metric of formula (26)) per recognised state, turning phase
-  (``turning_phase``: straight, turning, a turn ending, a turn starting) and horizon, and
+  (``turning_phase``: straight, turning, a turn ending, a turn starting, told by the turn
+  rate of now against the window's) and horizon, and
   shipped in ``monitor/models/predictors.npz``; without that file, ``DEFAULT_WEIGHTS``
   below (straight goes straight, turns end, orbits orbit).
 * Spread: ``sigma(h)² = Σ_j b[state, phase, h, j] x_j`` over ``SIGMA_FEATURES`` (a
-  constant, (speed·|ω|)², speed², the fit residual², (speed·|ω_recent|)²), with
+  constant, (speed·|ω|)², speed², the fit residual², (speed·|ω_now|)²), with
   non-negative coefficients fitted by least squares to the squared training errors of
   the same cell: a fast vehicle in a sharp turn, whose turn may end anywhere within the
   horizon, gets a wider spread than a slow one in the same state.
@@ -54,7 +58,8 @@ from monitor.track import Track
 from plugins.bpnet import DEFAULT_MODEL_PATH, load_predictor_models
 from plugins.kalman import Kinematics, arcs, estimate_kinematics, track_velocities
 
-H_MODELS = ("cv", "ct", "ct_fade", "orbit", "ct_rest", "orbit_rest", "ct_recent")
+H_MODELS = ("cv", "ct", "ct_fade", "orbit", "ct_rest", "orbit_rest", "ct_recent", "ct_now", "ct_now_fade",
+            "ct_recent_fade")
 V_MODELS = ("vz", "vz_fade", "hold")
 WEIGHT_KEYS = FLIGHT_STATES + ("any",)
 #: Horizons the weight tables are given at; other horizons are interpolated.
@@ -85,7 +90,7 @@ def _default_weights() -> tuple[np.ndarray, np.ndarray]:
     wv = np.zeros((n_s, N_PHASES, n_h, len(V_MODELS)))
     for i, s in enumerate(WEIGHT_KEYS):
         turning = {"circle": "orbit_rest", "turn": "ct_rest", "any": "ct"}.get(s, "ct_fade")
-        for ph, model in enumerate(("cv", turning, "ct_recent", "ct_recent")):
+        for ph, model in enumerate(("cv", turning, "ct_now", "ct_now")):
             wh[i, ph, :, H_MODELS.index(model)] = 1.0
         wv[i, :, :, V_MODELS.index("vz_fade" if s in ("climb", "descent", "any") else "vz")] = 1.0
     return wh, wv
@@ -93,12 +98,14 @@ def _default_weights() -> tuple[np.ndarray, np.ndarray]:
 
 PHASES = ("straight", "turning", "ending", "starting")
 N_PHASES = len(PHASES)
-#: A turn is ending when the newest second turns less than this share of the window's rate.
+#: A turn is ending when the turn rate of now is less than this share of the window's.
 ENDING_RATIO = 0.4
-#: A turn is starting when the newest second turns faster than this while the window does not.
+#: A turn is starting when the turn rate of now exceeds this while the window's does not.
 STARTING_RATE_DEG_S = 6.0
 DEFAULT_WEIGHTS = _default_weights()
-SIGMA_FEATURES = ("1", "(speed*omega)^2", "speed^2", "resid^2", "(speed*omega_recent)^2")
+SIGMA_FEATURES = ("1", "(speed*omega)^2", "speed^2", "resid^2", "(speed*omega_now)^2")
+#: Time constant (s) of the quickly fading turns ``ct_now_fade`` and ``ct_recent_fade``.
+QUICK_FADE_S = 1.0
 #: Spread coefficients when no trained table is shipped: an RMS error growing with the
 #: horizon, plus the fit residual.
 DEFAULT_SIGMA_COEF = np.array([[(0.5 + 0.15 * h + 0.06 * h * h) ** 2, 0.0, 0.0, 1.0, 0.0]
@@ -240,10 +247,10 @@ def effective_omega(k: Kinematics) -> float:
 def turning_phase(k: Kinematics) -> int:
     """Index in ``PHASES``: turning when the window's turn rate, shrunk by its uncertainty
     (``effective_omega``), reaches ``TURNING_RATE_DEG_S`` (the level definition); of a
-    turn, *ending* when the newest second turns less than ``ENDING_RATIO`` of that (or the
-    other way); of straight flight, *starting* when the newest second already turns faster
+    turn, *ending* when the turn rate of now (``Kinematics.omega_now``) is less than
+    ``ENDING_RATIO`` of that (or the other way); of straight flight, *starting* when it is faster
     than ``STARTING_RATE_DEG_S``. The classifier lags both changes by a window."""
-    w, wr = effective_omega(k), k.omega_recent
+    w, wr = effective_omega(k), k.omega_now
     if abs(w) >= math.radians(TURNING_RATE_DEG_S):
         return 2 if (wr * w <= 0.0 or abs(wr) < ENDING_RATIO * abs(w)) else 1
     return 3 if abs(wr) >= math.radians(STARTING_RATE_DEG_S) else 0
@@ -252,7 +259,7 @@ def turning_phase(k: Kinematics) -> int:
 def sigma_features(k: Kinematics) -> np.ndarray:
     """The regressors of the spread model (``SIGMA_FEATURES``)."""
     v = k.speed_h
-    return np.array([1.0, (v * effective_omega(k)) ** 2, v * v, k.resid ** 2, (v * k.omega_recent) ** 2])
+    return np.array([1.0, (v * effective_omega(k)) ** 2, v * v, k.resid ** 2, (v * k.omega_now) ** 2])
 
 
 def expected_remaining_deg(turned_deg: float, table: np.ndarray) -> float:
@@ -282,15 +289,17 @@ def candidates(track: Track, k: Kinematics, taus: np.ndarray, fade_s: float = 4.
     v_h = k.v[0:2]
     p0 = k.p0[0:2]
     omega = effective_omega(k)
-    const = p0 + arcs(v_h, np.array([0.0, omega, k.omega_recent]), taus)  # cv, ct, ct_recent
+    const = p0 + arcs(v_h, np.array([0.0, omega, k.omega_recent, k.omega_now]), taus)  # cv, ct, ct_recent, ct_now
     to_come = math.radians(expected_remaining_deg(math.degrees(k.turned),
                                                   rem["circle" if state == "circle" else "turn"]))
     rest_s = float(np.clip(to_come / abs(omega), 0.3, 60.0)) if abs(omega) > 1e-3 else fade_s
-    fading = p0 + fading_arcs(v_h, np.array([omega, omega]), taus, np.array([fade_s, rest_s]))
+    fading = p0 + fading_arcs(v_h, np.array([omega, omega, k.omega_now, k.omega_recent]), taus,
+                              np.array([fade_s, rest_s, QUICK_FADE_S, QUICK_FADE_S]))
     ct_fade, ct_rest = fading[0], (fading[1] if abs(omega) > 1e-3 else const[0])
     orbits = orbit_path(track, k, taus, math.radians(orbit_min_turn_deg), exit_after_rad=to_come, omega=omega)
     orbit, orbit_rest = orbits if orbits is not None else (const[1], ct_rest)
-    horiz = np.stack([const[0], const[1], ct_fade, orbit, ct_rest, orbit_rest, const[2]])
+    horiz = np.stack([const[0], const[1], ct_fade, orbit, ct_rest, orbit_rest, const[2], const[3], fading[2],
+                      fading[3]])
     u0, vz = k.p0[2], k.v[2]
     vert = np.stack([u0 + vz * taus, u0 + vz * fade_integral(taus, fade_s), np.full(len(taus), u0)])
     return horiz, vert

@@ -201,6 +201,52 @@ def test_kinematics_of_a_steady_turn():
     assert k.turned > math.radians(300)
 
 
+def test_kinematics_without_reported_velocity_fit_the_arc():
+    """Positions only, with noise: the arc fit finds the turn's velocity and rate, and
+    its velocity is steadier than the end slope of a quadratic through the same points."""
+    rng = np.random.default_rng(3)
+    errs_arc, errs_quad, omegas = [], [], []
+    for _ in range(30):
+        track = make_track("circle", seconds=20.0, reported=False)
+        rows = track.tail(40.0)
+        rows[:, 1:3] += rng.normal(0.0, 0.4, (len(rows), 2))
+        noisy = Track(600)
+        for row in rows:
+            noisy.append(row)
+        k = estimate_kinematics(noisy, 2.0)
+        true_v = motion("circle", np.array([20.0]))[1][0, :2]
+        errs_arc.append(np.linalg.norm(k.v[:2] - true_v))
+        tail = noisy.tail(2.0)
+        coef = np.polynomial.polynomial.polyfit(tail[:, 0] - tail[-1, 0], tail[:, 1:3], 2)
+        errs_quad.append(np.linalg.norm(coef[1] - true_v))
+        omegas.append(k.omega)
+    assert np.mean(errs_arc) < 0.8 * np.mean(errs_quad)
+    assert np.mean(omegas) == pytest.approx(0.2, abs=0.02)
+
+
+def _with_body_rates(track: Track, yaw_rate: float) -> Track:
+    """The same track with level attitude and a gyro z rate (clockwise yaw rate)."""
+    from monitor.track import COL
+
+    out = Track(600)
+    for row in track.tail(1e9):
+        row = row.copy()
+        row[[COL["roll_rad"], COL["pitch_rad"], COL["gyro_y_rad_s"]]] = 0.0
+        row[COL["gyro_z_rad_s"]] = yaw_rate
+        out.append(row)
+    return out
+
+
+def test_turn_rate_of_now_comes_from_the_body_rates_only_when_the_heading_follows_the_course():
+    circle = make_track("circle")
+    follows = estimate_kinematics(_with_body_rates(circle, -0.21), 3.0)  # ψ is clockwise
+    assert follows.omega_now == pytest.approx(0.21)
+    fixed_yaw = estimate_kinematics(_with_body_rates(circle, 0.0), 3.0)  # a camera drone holding its yaw
+    assert fixed_yaw.omega_now == pytest.approx(fixed_yaw.omega_recent)
+    no_imu = estimate_kinematics(circle, 3.0)
+    assert no_imu.omega_now == pytest.approx(no_imu.omega_recent)
+
+
 def test_adams_integrator_is_fourth_order():
     errs = []
     for h in (0.1, 0.05):
@@ -321,24 +367,24 @@ def test_predictions_for_the_first_half_do_not_change_when_the_log_is_cut():
             assert np.array_equal(a, b)
 
 
-def _kin(omega_deg_s: float, recent_deg_s: float, speed: float = 15.0, se_deg_s: float = 0.2):
+def _kin(omega_deg_s: float, now_deg_s: float, speed: float = 15.0, se_deg_s: float = 0.2):
     from plugins.kalman import Kinematics
 
     return Kinematics(np.zeros(3), np.array([speed, 0.0, 0.0]), np.zeros(3), speed, 0.0,
                       math.radians(omega_deg_s), 0.0, 0.0, 0.0, 0.5, 0.1, math.radians(se_deg_s),
-                      math.radians(recent_deg_s))
+                      math.radians(now_deg_s), math.radians(now_deg_s))
 
 
-@pytest.mark.parametrize("omega, recent, phase", [
+@pytest.mark.parametrize("omega, now, phase", [
     (0.5, 0.8, "straight"), (12.0, 11.0, "turning"), (12.0, 2.0, "ending"), (12.0, -4.0, "ending"),
     (1.0, 9.0, "starting"),
     (4.0, 4.0, "straight"),  # a turn rate within twice its uncertainty is shrunk: wobble, not a turn
 ])
-def test_turning_phases(omega, recent, phase):
+def test_turning_phases(omega, now, phase):
     from plugins.state_aware import PHASES, turning_phase
 
-    se = 3.0 if (omega, recent) == (4.0, 4.0) else 0.2
-    assert PHASES[turning_phase(_kin(omega, recent, se_deg_s=se))] == phase
+    se = 3.0 if (omega, now) == (4.0, 4.0) else 0.2
+    assert PHASES[turning_phase(_kin(omega, now, se_deg_s=se))] == phase
 
 
 def test_state_aware_spread_widens_with_speed_times_turn_rate():
