@@ -216,8 +216,9 @@ _GYRO_Y, _GYRO_Z = COL["gyro_y_rad_s"], COL["gyro_z_rad_s"]
 
 def body_turn_rate(rows: np.ndarray, tc: np.ndarray, omega: float) -> float | None:
     """Turn rate now (rad/s, counter-clockwise) from the body rates and attitude of the
-    newest ``BODY_RATE_S`` (at least the newest row): the Euler yaw rate ``ψ̇ = (q sin φ + r cos φ)/cos θ``, negated
-    (ψ is clockwise). It has none of the lag of a rate fitted to the course.
+    newest ``BODY_RATE_S`` (at least the newest row): the Euler yaw rate
+    ``ψ̇ = (q sin φ + r cos φ)/cos θ``, negated (ψ is clockwise). It has none of the lag of
+    a rate fitted to the course.
 
     The heading is not the course: it only stands for it when, over the window, the
     heading turned like the course (``omega``) did, as when the vehicle faces where it
