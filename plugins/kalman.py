@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from filterpy.kalman import IMMEstimator, KalmanFilter
 
+from monitor.features import G_M_S2
 from monitor.protocols import PredictedPath
 from monitor.track import COL, Track
 
@@ -211,14 +212,19 @@ def arc_fit(tc: np.ndarray, pos_h: np.ndarray, omega: float, iterations: int = 3
 #: Span (s) of body rates averaged for the turn rate of now.
 BODY_RATE_S = 0.35
 _ROLL, _PITCH = COL["roll_rad"], COL["pitch_rad"]
-_GYRO_Y, _GYRO_Z = COL["gyro_y_rad_s"], COL["gyro_z_rad_s"]
+_GYRO_X, _GYRO_Y, _GYRO_Z = COL["gyro_x_rad_s"], COL["gyro_y_rad_s"], COL["gyro_z_rad_s"]
 
 
-def body_turn_rate(rows: np.ndarray, tc: np.ndarray, omega: float) -> float | None:
-    """Turn rate now (rad/s, counter-clockwise) from the body rates and attitude of the
-    newest ``BODY_RATE_S`` (at least the newest row): the Euler yaw rate
-    ``ψ̇ = (q sin φ + r cos φ)/cos θ``, negated (ψ is clockwise). It has none of the lag of
-    a rate fitted to the course.
+def body_turn_rate(rows: np.ndarray, tc: np.ndarray, omega: float, speed_m_s: float = 0.0
+                   ) -> tuple[float, float] | None:
+    """Turn rate now (rad/s, counter-clockwise) and its rate of change (rad/s²) from the
+    body rates and attitude of the newest ``BODY_RATE_S`` (at least the newest row).
+
+    The turn rate is the Euler yaw rate ``ψ̇ = (q sin φ + r cos φ)/cos θ``, negated (ψ is
+    clockwise). It has none of the lag of a rate fitted to the course. Its rate of change
+    comes from the roll rate ``φ̇ = p + (q sin φ + r cos φ) tan θ`` through the banked turn
+    ``ω = −g tan φ / v``: ``ω̇ = −g φ̇ / (v cos² φ)``, which sees a turn start or roll out
+    while the yaw rate has barely moved (0 without a roll gyro or below 3 m/s).
 
     The heading is not the course: it only stands for it when, over the window, the
     heading turned like the course (``omega``) did, as when the vehicle faces where it
@@ -234,7 +240,13 @@ def body_turn_rate(rows: np.ndarray, tc: np.ndarray, omega: float) -> float | No
         return None
     t_ok = tc[ok]
     newest = t_ok >= min(-BODY_RATE_S, float(t_ok[-1]))  # at a low rate, the newest row alone
-    return float(np.mean(yaw_rate[newest]))
+    omega_dot = 0.0
+    p = rows[ok, _GYRO_X][newest]
+    if speed_m_s > 3.0 and np.isfinite(p).all():
+        ph, tn = phi[newest], th[newest]
+        roll_rate = p + (q[newest] * np.sin(ph) + r[newest] * np.cos(ph)) * np.tan(tn)
+        omega_dot = float(np.mean(-G_M_S2 * roll_rate / np.cos(ph) ** 2)) / speed_m_s
+    return float(np.mean(yaw_rate[newest])), omega_dot
 
 
 def fitted_velocity(t: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, float]:
@@ -521,6 +533,7 @@ class Kinematics:
     omega_se: float = 0.0  # standard error of omega (rad/s) from the heading fit's residuals
     omega_recent: float = 0.0  # turn rate over the newest RECENT_OMEGA_S only (responsive, noisier)
     omega_now: float = 0.0  # the body rates' turn rate of the newest BODY_RATE_S (else omega_recent)
+    omega_dot_now: float = 0.0  # its rate of change from the roll rate (rad/s², 0 without body rates)
 
 
 def local_slope_velocity(t: np.ndarray, pos: np.ndarray, half_window: int = 4) -> np.ndarray:
@@ -593,7 +606,8 @@ def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_veloci
     of a speed-weighted line through the course angles of the window's velocities
     (unbiased for a steady turn, unlike the curvature of a position quadratic); its
     rate ``omega_dot`` from the curvature of a quadratic through them (``with_rates``;
-    otherwise 0, which saves a fit). ``omega_now``: ``body_turn_rate``, else ``omega_recent``.
+    otherwise 0, which saves a fit). ``omega_now``, ``omega_dot_now``: ``body_turn_rate``, else
+    ``omega_recent`` and 0.
     """
     rows = track.tail(window_s)
     n = len(rows)
@@ -651,12 +665,11 @@ def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_veloci
         p0[0:2], v[0:2], omega, _ = arc_fit(tc[keep], rows[keep, 1:3], omega, max_turn_rate=wmax)
         sp = float(math.hypot(v[0], v[1]))
         theta = math.atan2(v[1], v[0])
-    omega_now = body_turn_rate(rows, tc, omega)
-    if omega_now is None:
-        omega_now = omega_recent
+    now = body_turn_rate(rows, tc, omega, sp)
+    omega_now, omega_dot_now = now if now is not None else (omega_recent, 0.0)
     turned = turning_episode(track, omega, turn_window_s) if abs(omega) > math.radians(2.0) else 0.0
     return Kinematics(p0, v, acc, sp, theta, omega, a_long, omega_dot, turned, resid, dt, omega_se,
-                      omega_recent, omega_now)
+                      omega_recent, omega_now, omega_dot_now)
 
 
 def turning_episode(track: Track, omega: float, window_s: float = 40.0,

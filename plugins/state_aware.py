@@ -24,18 +24,21 @@ The recognised state chooses the models' parameters and weights them:
   of the course held; ``ct_now``: the turn rate of now held (``omega_now``: from the
   body rates where the heading turns with the course, which sees a turn begin or end
   before the course does, else the newest second's); ``ct_now_fade`` and
-  ``ct_recent_fade``: those two fading within ``QUICK_FADE_S`` (a turn rolling out).
+  ``ct_recent_fade``: those two fading within ``QUICK_FADE_S`` (a turn rolling out);
+  ``ct_trend``: the turn rate of now heading for ``trend_omega`` (where the roll rate says
+  it is going) with the time constant ``TREND_TAU_S``.
 * Vertical candidates: ``vz`` (the current vertical speed held), ``vz_fade`` (fading
   with ``fade_s``), ``hold`` (level off now).
 * Centre at horizon h: ``Σ_m w_h[state, phase, h, m] c_m(h)`` and likewise vertically,
   with weights summing to one, fitted on training flights (``uavmon train predictors``:
   least mean distance, the metric of formula (26)) per recognised state, turning phase
   (``turning_phase``: straight, turning, a turn ending, a turn starting, told by the turn
-  rate of now against the window's) and horizon, and
+  rate the body rates head for against the window's) and horizon, and
   shipped in ``monitor/models/predictors.npz``; without that file, ``DEFAULT_WEIGHTS``
   below (straight goes straight, turns end, orbits orbit).
 * Spread: ``sigma(h)² = Σ_j b[state, phase, h, j] x_j`` over ``SIGMA_FEATURES`` (a
-  constant, (speed·|ω|)², speed², the fit residual², (speed·|ω_now|)²), with
+  constant, (speed·|ω|)², speed², the fit residual², (speed·|ω_now|)², (speed·|ω_trend −
+  ω_now|)²), with
   non-negative coefficients fitted by least squares to the squared training errors of
   the same cell: a fast vehicle in a sharp turn, whose turn may end anywhere within the
   horizon, gets a wider spread than a slow one in the same state.
@@ -59,7 +62,7 @@ from plugins.bpnet import DEFAULT_MODEL_PATH, load_predictor_models
 from plugins.kalman import Kinematics, arcs, estimate_kinematics, track_velocities
 
 H_MODELS = ("cv", "ct", "ct_fade", "orbit", "ct_rest", "orbit_rest", "ct_recent", "ct_now", "ct_now_fade",
-            "ct_recent_fade")
+            "ct_recent_fade", "ct_trend")
 V_MODELS = ("vz", "vz_fade", "hold")
 WEIGHT_KEYS = FLIGHT_STATES + ("any",)
 #: Horizons the weight tables are given at; other horizons are interpolated.
@@ -90,7 +93,7 @@ def _default_weights() -> tuple[np.ndarray, np.ndarray]:
     wv = np.zeros((n_s, N_PHASES, n_h, len(V_MODELS)))
     for i, s in enumerate(WEIGHT_KEYS):
         turning = {"circle": "orbit_rest", "turn": "ct_rest", "any": "ct"}.get(s, "ct_fade")
-        for ph, model in enumerate(("cv", turning, "ct_now", "ct_now")):
+        for ph, model in enumerate(("cv", turning, "ct_trend", "ct_trend")):
             wh[i, ph, :, H_MODELS.index(model)] = 1.0
         wv[i, :, :, V_MODELS.index("vz_fade" if s in ("climb", "descent", "any") else "vz")] = 1.0
     return wh, wv
@@ -98,17 +101,22 @@ def _default_weights() -> tuple[np.ndarray, np.ndarray]:
 
 PHASES = ("straight", "turning", "ending", "starting")
 N_PHASES = len(PHASES)
-#: A turn is ending when the turn rate of now is less than this share of the window's.
+#: A turn is ending when the turn rate it heads for (``trend_omega``) is less than this share
+#: of the window's.
 ENDING_RATIO = 0.4
-#: A turn is starting when the turn rate of now exceeds this while the window's does not.
+#: A turn is starting when the turn rate it heads for exceeds this while the window's does not.
 STARTING_RATE_DEG_S = 6.0
 DEFAULT_WEIGHTS = _default_weights()
-SIGMA_FEATURES = ("1", "(speed*omega)^2", "speed^2", "resid^2", "(speed*omega_now)^2")
+SIGMA_FEATURES = ("1", "(speed*omega)^2", "speed^2", "resid^2", "(speed*omega_now)^2",
+                  "(speed*(omega_trend-omega_now))^2")
 #: Time constant (s) of the quickly fading turns ``ct_now_fade`` and ``ct_recent_fade``.
 QUICK_FADE_S = 1.0
+#: Time constant (s) with which the turn rate of now goes where its rate of change points: a
+#: bank's response to the autopilot (0.3–0.9 s in the simulator's airframes).
+TREND_TAU_S = 0.8
 #: Spread coefficients when no trained table is shipped: an RMS error growing with the
 #: horizon, plus the fit residual.
-DEFAULT_SIGMA_COEF = np.array([[(0.5 + 0.15 * h + 0.06 * h * h) ** 2, 0.0, 0.0, 1.0, 0.0]
+DEFAULT_SIGMA_COEF = np.array([[(0.5 + 0.15 * h + 0.06 * h * h) ** 2, 0.0, 0.0, 1.0, 0.0, 0.0]
                                for h in WEIGHT_HORIZONS_S])
 
 
@@ -134,11 +142,13 @@ def fade_integral(taus: np.ndarray, fade_s: float) -> np.ndarray:
 
 
 def fading_arcs(v_h: np.ndarray, omegas: np.ndarray, taus: np.ndarray, fade_s: np.ndarray,
-                substeps: int = 4) -> np.ndarray:
-    """(K, H, 2) displacements of a horizontal velocity whose turn rate fades as ω_k e^{-τ/T_k}.
+                substeps: int = 4, omega_end: np.ndarray | None = None) -> np.ndarray:
+    """(K, H, 2) displacements of a horizontal velocity whose turn rate goes from ω_k to
+    ω_end,k (default 0) as ω_end + (ω − ω_end) e^{-τ/T_k}.
 
-    The course is θ(τ) = θ₀ + ω T (1 − e^{-τ/T}); positions are integrated by the midpoint
-    rule on a grid ``substeps`` times finer than the horizons' spacing, every arc at once."""
+    The course is θ(τ) = θ₀ + ω_end τ + (ω − ω_end) T (1 − e^{-τ/T}); positions are
+    integrated by the midpoint rule on a grid ``substeps`` times finer than the horizons'
+    spacing, every arc at once."""
     speed = math.hypot(v_h[0], v_h[1])
     theta0 = math.atan2(v_h[1], v_h[0])
     t_max = float(taus[-1])
@@ -146,7 +156,12 @@ def fading_arcs(v_h: np.ndarray, omegas: np.ndarray, taus: np.ndarray, fade_s: n
     dt = t_max / n
     mid = (np.arange(n) + 0.5) * dt
     fade = np.asarray(fade_s, dtype=float)[:, None]
-    theta = theta0 + np.asarray(omegas, dtype=float)[:, None] * (fade * (1.0 - np.exp(-mid / fade)))
+    w = np.asarray(omegas, dtype=float)[:, None]
+    if omega_end is None:
+        theta = theta0 + w * (fade * (1.0 - np.exp(-mid / fade)))
+    else:
+        w_end = np.asarray(omega_end, dtype=float)[:, None]
+        theta = theta0 + w_end * mid + (w - w_end) * (fade * (1.0 - np.exp(-mid / fade)))
     k = len(fade)
     en = np.zeros((k, n + 1, 2))
     np.cumsum(speed * dt * np.cos(theta), axis=1, out=en[:, 1:, 0])
@@ -244,13 +259,20 @@ def effective_omega(k: Kinematics) -> float:
     return k.omega * k.omega ** 2 / (k.omega ** 2 + (2.0 * k.omega_se) ** 2 + 1e-12)
 
 
+def trend_omega(k: Kinematics) -> float:
+    """The turn rate the vehicle is heading for: the turn rate of now plus its rate of change
+    (from the roll rate) over ``TREND_TAU_S``, within the course fits' limit of 40°/s."""
+    w_max = math.radians(40.0)
+    return float(np.clip(k.omega_now + TREND_TAU_S * k.omega_dot_now, -w_max, w_max))
+
+
 def turning_phase(k: Kinematics) -> int:
     """Index in ``PHASES``: turning when the window's turn rate, shrunk by its uncertainty
     (``effective_omega``), reaches ``TURNING_RATE_DEG_S`` (the level definition); of a
-    turn, *ending* when the turn rate of now (``Kinematics.omega_now``) is less than
+    turn, *ending* when the turn rate it heads for (``trend_omega``) is less than
     ``ENDING_RATIO`` of that (or the other way); of straight flight, *starting* when it is faster
     than ``STARTING_RATE_DEG_S``. The classifier lags both changes by a window."""
-    w, wr = effective_omega(k), k.omega_now
+    w, wr = effective_omega(k), trend_omega(k)
     if abs(w) >= math.radians(TURNING_RATE_DEG_S):
         return 2 if (wr * w <= 0.0 or abs(wr) < ENDING_RATIO * abs(w)) else 1
     return 3 if abs(wr) >= math.radians(STARTING_RATE_DEG_S) else 0
@@ -259,7 +281,8 @@ def turning_phase(k: Kinematics) -> int:
 def sigma_features(k: Kinematics) -> np.ndarray:
     """The regressors of the spread model (``SIGMA_FEATURES``)."""
     v = k.speed_h
-    return np.array([1.0, (v * effective_omega(k)) ** 2, v * v, k.resid ** 2, (v * k.omega_now) ** 2])
+    return np.array([1.0, (v * effective_omega(k)) ** 2, v * v, k.resid ** 2, (v * k.omega_now) ** 2,
+                     (v * (trend_omega(k) - k.omega_now)) ** 2])
 
 
 def expected_remaining_deg(turned_deg: float, table: np.ndarray) -> float:
@@ -293,13 +316,14 @@ def candidates(track: Track, k: Kinematics, taus: np.ndarray, fade_s: float = 4.
     to_come = math.radians(expected_remaining_deg(math.degrees(k.turned),
                                                   rem["circle" if state == "circle" else "turn"]))
     rest_s = float(np.clip(to_come / abs(omega), 0.3, 60.0)) if abs(omega) > 1e-3 else fade_s
-    fading = p0 + fading_arcs(v_h, np.array([omega, omega, k.omega_now, k.omega_recent]), taus,
-                              np.array([fade_s, rest_s, QUICK_FADE_S, QUICK_FADE_S]))
+    fading = p0 + fading_arcs(v_h, np.array([omega, omega, k.omega_now, k.omega_recent, k.omega_now]), taus,
+                              np.array([fade_s, rest_s, QUICK_FADE_S, QUICK_FADE_S, TREND_TAU_S]),
+                              omega_end=np.array([0.0, 0.0, 0.0, 0.0, trend_omega(k)]))
     ct_fade, ct_rest = fading[0], (fading[1] if abs(omega) > 1e-3 else const[0])
     orbits = orbit_path(track, k, taus, math.radians(orbit_min_turn_deg), exit_after_rad=to_come, omega=omega)
     orbit, orbit_rest = orbits if orbits is not None else (const[1], ct_rest)
     horiz = np.stack([const[0], const[1], ct_fade, orbit, ct_rest, orbit_rest, const[2], const[3], fading[2],
-                      fading[3]])
+                      fading[3], fading[4]])
     u0, vz = k.p0[2], k.v[2]
     vert = np.stack([u0 + vz * taus, u0 + vz * fade_integral(taus, fade_s), np.full(len(taus), u0)])
     return horiz, vert

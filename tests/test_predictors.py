@@ -224,15 +224,18 @@ def test_kinematics_without_reported_velocity_fit_the_arc():
     assert np.mean(omegas) == pytest.approx(0.2, abs=0.02)
 
 
-def _with_body_rates(track: Track, yaw_rate: float) -> Track:
-    """The same track with level attitude and a gyro z rate (clockwise yaw rate)."""
+def _with_body_rates(track: Track, yaw_rate: float, roll: float = 0.0, roll_rate: float = math.nan) -> Track:
+    """The same track with the given roll, no pitch, and gyro rates for a (clockwise) yaw
+    rate and a roll rate (none: NaN, no roll gyro)."""
     from monitor.track import COL
 
     out = Track(600)
     for row in track.tail(1e9):
         row = row.copy()
-        row[[COL["roll_rad"], COL["pitch_rad"], COL["gyro_y_rad_s"]]] = 0.0
-        row[COL["gyro_z_rad_s"]] = yaw_rate
+        row[[COL["pitch_rad"], COL["gyro_y_rad_s"]]] = 0.0
+        row[COL["roll_rad"]] = roll
+        row[COL["gyro_z_rad_s"]] = yaw_rate / math.cos(roll)
+        row[COL["gyro_x_rad_s"]] = roll_rate
         out.append(row)
     return out
 
@@ -245,6 +248,24 @@ def test_turn_rate_of_now_comes_from_the_body_rates_only_when_the_heading_follow
     assert fixed_yaw.omega_now == pytest.approx(fixed_yaw.omega_recent)
     no_imu = estimate_kinematics(circle, 3.0)
     assert no_imu.omega_now == pytest.approx(no_imu.omega_recent)
+    assert follows.omega_dot_now == 0.0 and no_imu.omega_dot_now == 0.0  # no roll gyro, no trend
+
+
+def test_rolling_out_of_a_banked_turn_points_the_turn_rate_to_zero():
+    """A 10 m/s, 0.2 rad/s left turn banked at the coordinated angle, the roll rate taking
+    the bank off: the turn rate's rate of change is −g φ̇ / (v cos² φ), against the turn,
+    and the phase says the turn is ending while the yaw rate still says turning."""
+    from plugins.state_aware import PHASES, trend_omega, turning_phase
+
+    circle = make_track("circle")
+    bank = math.atan(-0.2 * 10.0 / 9.80665)  # a left turn: left wing down
+    held = estimate_kinematics(_with_body_rates(circle, -0.2, bank, 0.0), 3.0)
+    rolling = estimate_kinematics(_with_body_rates(circle, -0.2, bank, 0.25), 3.0)
+    assert held.omega_dot_now == pytest.approx(0.0, abs=1e-9)
+    assert rolling.omega_dot_now == pytest.approx(-9.80665 * 0.25 / (10.0 * math.cos(bank) ** 2), rel=1e-3)
+    assert PHASES[turning_phase(held)] == "turning"
+    assert trend_omega(rolling) < 0.4 * rolling.omega
+    assert PHASES[turning_phase(rolling)] == "ending"
 
 
 def test_adams_integrator_is_fourth_order():
@@ -253,6 +274,21 @@ def test_adams_integrator_is_fourth_order():
         xs = adams_integrate(lambda t, x: (x[0], -x[1], math.cos(t)), (1.0, 1.0, 0.0), h, int(round(2 / h)))
         errs.append(abs(xs[-1][0] - math.exp(2.0)))
     assert errs[0] / errs[1] > 8.0  # 2^3 at least; 2^4 asymptotically
+
+
+def test_fading_arcs_go_from_one_turn_rate_to_another():
+    from plugins.kalman import arcs
+    from plugins.state_aware import fading_arcs
+
+    v, taus = np.array([12.0, 5.0]), np.arange(0.5, 10.01, 0.5)
+    same = fading_arcs(v, np.array([0.15]), taus, np.array([0.8]), omega_end=np.array([0.15]))
+    np.testing.assert_allclose(same[0], arcs(v, np.array([0.15]), taus)[0], atol=0.05)  # a held turn
+    to_zero = fading_arcs(v, np.array([0.15]), taus, np.array([0.8]))
+    np.testing.assert_array_equal(to_zero, fading_arcs(v, np.array([0.15]), taus, np.array([0.8]),
+                                                       omega_end=np.array([0.0])))
+    onset = fading_arcs(v, np.array([0.0]), taus, np.array([0.8]), omega_end=np.array([0.2]))[0]
+    heading = np.unwrap(np.arctan2(*np.diff(onset, axis=0).T[::-1]))
+    assert np.diff(heading)[-1] / 0.5 == pytest.approx(0.2, abs=2e-3)  # settled at the new rate
 
 
 def test_fit_circle_recovers_centre_and_radius():
@@ -367,24 +403,27 @@ def test_predictions_for_the_first_half_do_not_change_when_the_log_is_cut():
             assert np.array_equal(a, b)
 
 
-def _kin(omega_deg_s: float, now_deg_s: float, speed: float = 15.0, se_deg_s: float = 0.2):
+def _kin(omega_deg_s: float, now_deg_s: float, speed: float = 15.0, se_deg_s: float = 0.2,
+         now_dot_deg_s2: float = 0.0):
     from plugins.kalman import Kinematics
 
     return Kinematics(np.zeros(3), np.array([speed, 0.0, 0.0]), np.zeros(3), speed, 0.0,
                       math.radians(omega_deg_s), 0.0, 0.0, 0.0, 0.5, 0.1, math.radians(se_deg_s),
-                      math.radians(now_deg_s), math.radians(now_deg_s))
+                      math.radians(now_deg_s), math.radians(now_deg_s), math.radians(now_dot_deg_s2))
 
 
-@pytest.mark.parametrize("omega, now, phase", [
-    (0.5, 0.8, "straight"), (12.0, 11.0, "turning"), (12.0, 2.0, "ending"), (12.0, -4.0, "ending"),
-    (1.0, 9.0, "starting"),
-    (4.0, 4.0, "straight"),  # a turn rate within twice its uncertainty is shrunk: wobble, not a turn
+@pytest.mark.parametrize("omega, now, now_dot, phase", [
+    (0.5, 0.8, 0.0, "straight"), (12.0, 11.0, 0.0, "turning"), (12.0, 2.0, 0.0, "ending"),
+    (12.0, -4.0, 0.0, "ending"), (1.0, 9.0, 0.0, "starting"),
+    (12.0, 11.0, -10.0, "ending"),  # still turning, but rolling out
+    (1.0, 2.0, 10.0, "starting"),  # not yet turning, but banking in
+    (4.0, 4.0, 0.0, "straight"),  # a turn rate within twice its uncertainty is shrunk: wobble, not a turn
 ])
-def test_turning_phases(omega, now, phase):
+def test_turning_phases(omega, now, now_dot, phase):
     from plugins.state_aware import PHASES, turning_phase
 
     se = 3.0 if (omega, now) == (4.0, 4.0) else 0.2
-    assert PHASES[turning_phase(_kin(omega, now, se_deg_s=se))] == phase
+    assert PHASES[turning_phase(_kin(omega, now, se_deg_s=se, now_dot_deg_s2=now_dot))] == phase
 
 
 def test_state_aware_spread_widens_with_speed_times_turn_rate():
