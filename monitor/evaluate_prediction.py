@@ -1,6 +1,8 @@
 """``uavmon evaluate prediction``: predictors and envelopes scored against the truth.
 
-In: simulator flights (``--flights N --seed S --param-ranges test``), run through the
+In: simulator flights (``--flights N --seed S --param-ranges test``; ``--scenario
+waypoints`` for flights from the independent guidance-law generator ``sim.waypoints``
+instead of the scripted segments the predictors were tuned on), run through the
 service's own ``VehiclePipeline`` (preprocessing, classifier, the default predictor and
 its envelope), with every other predictor asked on the same track at every
 ``--stride`` seconds; or a history database with the truth of the replayed log
@@ -55,6 +57,9 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
 BASELINES = ("constant_velocity", "kf_cv", "kf_ca", "coordinated_turn", "imm")
 SINGLE_BASELINES = ("coordinated_turn", "imm")
 DEFAULT_VARIANT = "state_aware"
+#: Simulator scenarios the prediction is scored on: the scripted segments of ``sim.mission``
+#: (``random``) or the independent guidance-law flights of ``sim.waypoints``.
+EVAL_SCENARIOS = ("random", "waypoints")
 REPORT_HORIZONS_S = (1.0, 3.0, 5.0, 10.0)
 
 
@@ -105,10 +110,12 @@ class StepContext:
 
 
 def sim_flights(n_flights: int, seed: int, param_ranges: str, vehicles: int = 2,
-                duration_s: float = 240.0, rates_hz: Iterable[float] = (10.0, 5.0, 2.0, 4.0)) -> Iterator[tuple[Any, list]]:
+                duration_s: float = 240.0, rates_hz: Iterable[float] = (10.0, 5.0, 2.0, 4.0),
+                scenario: str = "random") -> Iterator[tuple[Any, list]]:
     """Varied simulator flights: both vehicle types, several link rates, all sensor
     errors on (noise, bias, glitches, dropouts, wind); a third of them without reported
-    velocity (``zero_velocity``, as some autopilots send). Yields (spec, (messages, truths))."""
+    velocity (``zero_velocity``, as some autopilots send). ``scenario`` is the simulator's
+    (``EVAL_SCENARIOS``). Yields (spec, (messages, truths))."""
     from .sim import SimSpec, simulate
 
     rates = tuple(rates_hz)
@@ -117,7 +124,7 @@ def sim_flights(n_flights: int, seed: int, param_ranges: str, vehicles: int = 2,
                        rate_hz=rates[i % len(rates)],
                        vehicle_types=("multicopter", "fixed_wing") if i % 2 == 0 else ("fixed_wing", "multicopter"),
                        param_ranges=param_ranges, zero_velocity=(i % 3 == 2),
-                       sysid_base=1 + (i % 50))
+                       sysid_base=1 + (i % 50), scenario=scenario)
         yield spec, simulate(spec)
 
 
@@ -392,7 +399,12 @@ def summarise(arr: dict[str, Any], hs: np.ndarray, variants: Iterable[str]) -> d
 
 
 def format_table(summary: dict[str, Any]) -> str:
-    lines = [f"prediction times: {summary['n_prediction_times']}  (by true state: "
+    lines = []
+    flights = summary.get("flights")
+    if flights:
+        lines.append(f"simulated flights: scenario {flights.get('scenario', 'random')}, {flights['n']} from seed "
+                     f"{flights['seed']}, {flights['param_ranges']} parameter ranges")
+    lines += [f"prediction times: {summary['n_prediction_times']}  (by true state: "
              + ", ".join(f"{s} {n}" for s, n in summary["n_by_truth_state"].items())
              + f"; recognised = true for {100 * summary['state_accuracy']:.1f} %)"]
     head = f"{'model':<22}" + "".join(f"{'ADE' + format(h, 'g'):>8}" for h in REPORT_HORIZONS_S) \
@@ -689,6 +701,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=240.0, help="seconds per flight (default 240)")
     p.add_argument("--seed", type=int, default=9000, help="first flight seed (default 9000, never trained on)")
     p.add_argument("--param-ranges", default="test", choices=["train", "test"])
+    p.add_argument("--scenario", default="random", choices=list(EVAL_SCENARIOS),
+                   help="simulated flights: random (scripted segments, default) or waypoints "
+                        "(an independent guidance-law generator)")
     p.add_argument("--stride", type=float, default=0.5, help="seconds between scored predictions")
     p.add_argument("--classifier", help="classifier plugin (default: the config's)")
     p.add_argument("--variants", help="comma-separated subset of: " + ", ".join(VARIANTS))
@@ -723,7 +738,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--flights and --vehicles must be >= 1, --duration >= 30 s, --stride > 0")
     if not 0.5 <= args.probability < 1:
         raise ConfigError("--probability must be in [0.5, 1)")
-    flights = sim_flights(args.flights, args.seed, args.param_ranges, args.vehicles, args.duration)
+    flights = sim_flights(args.flights, args.seed, args.param_ranges, args.vehicles, args.duration,
+                          scenario=args.scenario)
     rec = collect(flights, variants, args.stride, args.classifier, args.probability, args.calibration,
                   progress=True)
     arr = rec.arrays()
@@ -731,7 +747,8 @@ def run(args: argparse.Namespace) -> int:
     summary["command"] = " ".join(["uavmon", "evaluate", "prediction"] + sys.argv[3:])
     summary["probability"] = args.probability
     summary["flights"] = {"n": args.flights, "seed": args.seed, "param_ranges": args.param_ranges,
-                          "vehicles": args.vehicles, "duration_s": args.duration}
+                          "vehicles": args.vehicles, "duration_s": args.duration,
+                          "scenario": args.scenario}
     print(format_table(summary))
     out.mkdir(parents=True, exist_ok=True)
     (out / "prediction_eval.json").write_text(json.dumps(summary, indent=1, default=float))

@@ -97,6 +97,30 @@ def test_cli_rejects_bad_options():
         ev.run(p.parse_args(["--db", "no-such.db"]))
 
 
+def test_scenario_option_picks_the_flights_and_keeps_the_default():
+    from monitor.sim import SimSpec
+
+    p = argparse.ArgumentParser()
+    ev.add_arguments(p)
+    assert p.parse_args([]).scenario == "random"
+    assert p.parse_args(["--scenario", "waypoints"]).scenario == "waypoints"
+    with pytest.raises(SystemExit):
+        p.parse_args(["--scenario", "breach"])
+    spec, _ = next(ev.sim_flights(1, 9100, "test", duration_s=30.0))
+    # The default flights are the ones made before the option existed.
+    assert spec == SimSpec(vehicles=2, seed=9100, duration_s=30.0, rate_hz=10.0,
+                           vehicle_types=("multicopter", "fixed_wing"), param_ranges="test",
+                           zero_velocity=False, sysid_base=1)
+    spec_w, (_, truths) = next(ev.sim_flights(1, 9100, "test", duration_s=30.0,
+                                              scenario="waypoints"))
+    assert spec_w.scenario == "waypoints" and len(truths) == 2
+    summary = {"n_prediction_times": 0, "n_by_truth_state": {s: 0 for s in FLIGHT_STATES},
+               "state_accuracy": math.nan, "variants": {}, "by_state": {}, "coverage": {},
+               "flights": {"n": 1, "seed": 9100, "param_ranges": "test", "scenario": "waypoints"}}
+    assert ev.format_table(summary).splitlines()[0].startswith(
+        "simulated flights: scenario waypoints, 1 from seed 9100")
+
+
 def test_db_mode_scores_a_replayed_tlog(tmp_path):
     from monitor import config as config_mod
     from monitor.replay import replay_file

@@ -1,5 +1,6 @@
 """The fleet simulator: determinism, state definitions, rates, framing, switches,
-scenarios, faults, UDP, truth round trip, CLI."""
+scenarios (with the guidance-law ``waypoints`` flights and their labels), faults, UDP,
+truth round trip, CLI."""
 
 from __future__ import annotations
 
@@ -19,12 +20,16 @@ from pymavlink import mavutil
 from monitor.convert import samples_from_mavlink
 from monitor.errors import ConfigError, InputError
 from monitor.geo import LocalFrame
+from monitor.messages import FLIGHT_STATES
 from monitor.sim import (DEFAULT_ZONE, SETTLE_S, SensorSpec, SimSpec, read_truth, send_udp,
                          simulate, write_tlog)
 from monitor.sim import cli as sim_cli
+from monitor.sim.kinematics import G_M_S2, attitude_and_imu
 from monitor.sim.mission import _fit_circle
 from monitor.sim.spec import (RANGES, SENSOR_RANGES, TURN_RATE_DEG_S, WIND_M_S, draw,
                               draw_vehicle, split_of)
+from monitor.sim.waypoints import (fly_waypoints, label_runs, label_states, merge_short_runs,
+                                   path_course, runs)
 
 QUIET = SensorSpec(noise=False, gps_bias=False, glitches=False, dropouts=False,
                    baro_drift=False)
@@ -329,6 +334,194 @@ def test_level_scenario_flies_one_straight_leg():
         assert set(tr.state.tolist()) == {"level"}
         course = np.unwrap(np.arctan2(tr.ve_m_s, tr.vn_m_s))
         assert np.degrees(np.ptp(course)) < 10.0
+
+
+# ------------------------------------------------------- waypoints (guidance-law) flights
+
+def _waypoint_flight(vehicle_type: str, seed: int, duration_s: float = 600.0,
+                     split: str = "test", wind: bool = True):
+    rng = np.random.default_rng([seed, 77])
+    params = draw_vehicle(rng, vehicle_type, split, SensorSpec(wind=wind))
+    return params, fly_waypoints(params, rng, duration_s)
+
+
+@pytest.mark.parametrize("vehicle_type", ["multicopter", "fixed_wing"])
+def test_waypoints_flight_is_deterministic_for_a_seed(vehicle_type):
+    _, a = _waypoint_flight(vehicle_type, 3, 200.0)
+    _, b = _waypoint_flight(vehicle_type, 3, 200.0)
+    _, c = _waypoint_flight(vehicle_type, 4, 200.0)
+    for name in ("e_m", "n_m", "u_m", "ve_m_s", "vu_m_s", "course_rad", "bank_rad",
+                 "state_code", "seg_index", "seg_turned_deg", "seg_start_s"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert a.segments == b.segments
+    assert not np.array_equal(a.e_m, c.e_m)
+
+
+def test_waypoints_scenario_gives_the_same_bytes_for_a_seed():
+    spec = SimSpec(vehicles=2, seed=5, duration_s=40.0, scenario="waypoints")
+    assert _digest(spec) == _digest(spec)
+    assert _digest(spec) != _digest(SimSpec(vehicles=2, seed=5, duration_s=40.0))
+
+
+@pytest.mark.parametrize("vehicle_type", ["multicopter", "fixed_wing"])
+@pytest.mark.parametrize("seed,split,wind", [(0, "test", True), (1, "train", True),
+                                             (2, "test", False)],
+                         ids=["test-wind", "train-wind", "test-still"])
+def test_waypoints_flight_is_physically_sane(vehicle_type, seed, split, wind):
+    p, k = _waypoint_flight(vehicle_type, seed, 600.0, split, wind)
+    n = len(k.t_s)
+    assert n == int(math.ceil(600.0 / 0.02)) + 1
+    np.testing.assert_allclose(np.diff(k.t_s), 0.02)
+    for name in ("e_m", "n_m", "u_m", "ve_m_s", "vn_m_s", "vu_m_s", "course_rad",
+                 "groundspeed_m_s", "bank_rad", "seg_t_s", "seg_turned_deg"):
+        arr = getattr(k, name)
+        assert len(arr) == n and np.isfinite(arr).all(), name
+    # Positions integrate the velocities (the path is one trajectory, not pieces).
+    np.testing.assert_allclose(np.diff(k.e_m), k.ve_m_s[:-1] * 0.02, atol=0.01)
+    np.testing.assert_allclose(np.diff(k.u_m), k.vu_m_s[:-1] * 0.02, atol=0.01)
+    np.testing.assert_allclose(k.groundspeed_m_s, np.hypot(k.ve_m_s, k.vn_m_s), atol=1e-9)
+    assert p.min_alt_m <= k.u_m.min() and k.u_m.max() <= p.max_alt_m
+    assert np.hypot(k.e_m, k.n_m).max() < p.max_home_m + 500.0
+    assert k.vu_m_s.max() <= p.climb_rate_m_s + 1e-6
+    assert k.vu_m_s.min() >= -p.descent_rate_m_s - 1e-6
+    if vehicle_type == "fixed_wing":
+        air = np.hypot(k.ve_m_s - k.wind_en_m_s[0], k.vn_m_s - k.wind_en_m_s[1])
+        assert air.min() >= 0.9 * 13.0
+        assert air.max() <= 1.2 * p.cruise_speed_m_s + 0.05
+        assert np.abs(k.bank_rad).max() <= p.bank_max_rad + 1e-9
+        assert np.degrees(np.abs(k.bank_rad).max()) > 15.0      # it does bank to turn
+        if not wind:  # coordinated turns: in still air the course turns at g tan φ / V
+            np.testing.assert_allclose(np.diff(k.course_rad),
+                                       G_M_S2 * np.tan(k.bank_rad[1:]) / air[:-1] * 0.02,
+                                       atol=1e-9)
+    else:
+        assert k.groundspeed_m_s.max() <= 1.1 * p.cruise_speed_m_s * 1.2
+        assert np.all(k.bank_rad == 0.0)
+        accel = np.hypot(np.diff(k.ve_m_s), np.diff(k.vn_m_s)) / 0.02
+        assert accel.max() <= 4.0 + 1e-6             # the position controller's limit
+        yaw_rate = np.degrees(np.abs(np.diff(k.course_rad))) / 0.02
+        assert yaw_rate.max() <= 90.0 + 1e-6
+    dyn = attitude_and_imu(k, p)
+    assert all(np.isfinite(getattr(dyn, f)).all() for f in
+               ("roll_rad", "pitch_rad", "yaw_rad", "p_rad_s", "q_rad_s", "r_rad_s",
+                "fx_m_s2", "fy_m_s2", "fz_m_s2", "airspeed_m_s"))
+
+
+def _check_waypoint_labels(k):
+    """The label rules of ``sim.waypoints``, checked on the finished track."""
+    code = {s: i for i, s in enumerate(FLIGHT_STATES)}
+    starts = np.searchsorted(k.t_s, k.seg_start_s - 1e-9)
+    assert starts[0] == 0 and len(starts) == len(k.segments)
+    np.testing.assert_array_equal(k.seg_index, np.searchsorted(starts, np.arange(len(k.t_s)),
+                                                               side="right") - 1)
+    ends = np.append(starts[1:], len(k.t_s))
+    assert (ends - starts).min() >= 50                     # no run shorter than 1 s
+    for i, (a, b) in enumerate(zip(starts, ends)):
+        seg = k.segments[i]
+        assert (k.state_code[a:b] == code[seg.state]).all()
+        assert math.isclose(seg.duration_s, (b - a) * 0.02)
+        vz = k.vu_m_s[a:b]
+        if seg.state == "climb":
+            assert np.median(vz) >= 1.0 and np.mean(vz >= 1.0) > 0.8
+        elif seg.state == "descent":
+            assert np.median(vz) <= -1.0 and np.mean(vz <= -1.0) > 0.8
+        elif seg.state in ("turn", "circle"):
+            assert np.mean(np.abs(vz) < 1.0) > 0.8
+            lo, hi = (30.0, 360.0) if seg.state == "turn" else (360.0, math.inf)
+            assert lo <= seg.turn_deg < hi, (i, seg)
+        if seg.state == "level":
+            assert np.mean(np.abs(vz) < 1.0) > 0.8
+    np.testing.assert_allclose(k.seg_t_s, k.t_s - k.seg_start_s[k.seg_index], atol=1e-9)
+
+
+@pytest.mark.parametrize("vehicle_type", ["multicopter", "fixed_wing"])
+def test_waypoints_flights_hold_every_state(vehicle_type):
+    seen = set()
+    for seed in range(4):
+        _, k = _waypoint_flight(vehicle_type, seed, 600.0)
+        states = {k.segments[i].state for i in np.unique(k.seg_index)}
+        assert {"turn", "level"} <= states, (seed, states)
+        _check_waypoint_labels(k)
+        seen |= states
+    assert seen == set(FLIGHT_STATES)
+
+
+def test_waypoint_labels_follow_the_rules_on_a_known_path():
+    dt = 0.02
+    pieces = [  # (seconds, course rate deg/s, vz m/s)
+        (20.0, 0.0, 0.0), (9.0, 10.0, 0.0), (20.0, 0.0, 0.0),     # a 90° turn
+        (20.0, 20.0, 0.0), (20.0, 0.0, 0.0),                      # 400°: a circle
+        (4.0, 5.0, 0.0), (20.0, 0.0, 0.0),                        # a 20° correction
+        (0.5, 0.0, 2.0), (20.0, 0.0, 0.0),                        # a 0.5 s blip: merged
+        (15.0, 0.0, 2.5), (10.0, 0.0, 0.0), (15.0, 0.0, -2.0),    # climb, level, descent
+        (10.0, -12.0, 0.0), (10.0, 12.0, 0.0), (20.0, 0.0, 0.0),  # S-turn: two turns
+    ]
+    rate = np.concatenate([np.full(int(round(s / dt)), math.radians(r)) for s, r, _ in pieces])
+    vz = np.concatenate([np.full(int(round(s / dt)), v) for s, _, v in pieces])
+    course = np.concatenate([[0.0], np.cumsum(rate[:-1] * dt)])
+    key = label_runs(course, vz, dt)
+    names = [FLIGHT_STATES[int(k) % 10] for k in key[runs(key)[0]]]
+    assert names == ["level", "turn", "level", "circle", "level", "climb", "level",
+                     "descent", "turn", "turn", "level"]
+    np.testing.assert_array_equal(label_states(course, vz, dt), key % 10)
+
+
+def test_a_hover_holds_the_course_of_the_path():
+    ve = np.concatenate([np.full(100, 5.0), np.zeros(100), np.full(100, -5.0)])
+    vn = np.concatenate([np.zeros(100), np.full(100, 0.01), np.zeros(100)])
+    course = path_course(ve, vn)
+    assert np.allclose(course[:200], math.pi / 2)
+    assert math.isclose(abs(course[-1] - course[0]), math.pi)
+
+
+@given(st.lists(st.tuples(st.integers(0, 4), st.integers(1, 120)), min_size=1, max_size=40),
+       st.integers(1, 60))
+def test_merging_short_runs_leaves_none(pieces, min_len):
+    labels = np.repeat(np.array([v for v, _ in pieces], np.int16),
+                       [n for _, n in pieces])
+    merged = merge_short_runs(labels, min_len)
+    assert len(merged) == len(labels)
+    assert set(merged.tolist()) <= set(labels.tolist())
+    starts, ends = runs(merged)
+    if len(starts) > 1:
+        assert (ends - starts).min() >= min_len
+    if (runs(labels)[1] - runs(labels)[0]).min() >= min_len:
+        np.testing.assert_array_equal(merged, labels)       # nothing to merge, unchanged
+
+
+def test_waypoints_scenario_through_the_converter():
+    spec = SimSpec(vehicles=2, seed=6, duration_s=90.0, scenario="waypoints",
+                   sensors=SensorSpec(glitches=False))
+    stream, truths = simulate(spec)
+    counts: dict[str, int] = {}
+    samples = list(samples_from_mavlink(stream, counts))
+    assert counts == {}
+    frame = LocalFrame(*spec.home)
+    assert {tr.vehicle_type for tr in truths} == {"multicopter", "fixed_wing"}
+    for tr in truths:
+        mine = [s for s in samples if s.vehicle_id == tr.system_id]
+        sent = int((tr.sent == 1).sum())
+        # At most one sample more, at the very start: the converter's doing, not the
+        # scenario's (the random flight of this seed has it too).
+        assert sent <= len(mine) <= sent + 1 and sent > 0.9 * len(tr)
+        t = np.array([s.t_s for s in mine])
+        e, n, _u = frame.to_enu([s.lat_deg for s in mine], [s.lon_deg for s in mine],
+                                [s.alt_m for s in mine])
+        err = np.hypot(e - np.interp(t, tr.t_unix_s, tr.e_m),
+                       n - np.interp(t, tr.t_unix_s, tr.n_m))
+        assert np.median(err) < 3.0
+        assert set(tr.state.tolist()) <= set(FLIGHT_STATES) and "level" in set(tr.state)
+        assert np.all(np.diff(tr.seg_index) >= 0)
+
+
+def test_cli_writes_a_waypoints_tlog(tmp_path, capsys):
+    path = tmp_path / "wp.tlog"
+    code = sim_cli.run(_parse(["--vehicles", "2", "--duration", "30", "--tlog", str(path),
+                               "--scenario", "waypoints", "--rate", "5"]))
+    assert code == 0
+    assert "messages" in capsys.readouterr().out
+    truths = read_truth(str(path))
+    assert len(truths) == 2 and all(len(t) == 150 for t in truths)
 
 
 # ---------------------------------------------------------------------------- faults

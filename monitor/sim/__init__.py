@@ -5,7 +5,8 @@ faults). Out: MAVLink 2 messages of every vehicle in time order (``simulate``), 
 as a ``.tlog`` with a truth sidecar (``write_tlog`` / ``read_truth``) or sent over UDP
 (``send_udp``). Modules, in the order a flight is made: ``spec`` (what is asked, the
 parameter ranges and their train/test split), ``mission`` (random missions and geofence
-scenarios), ``kinematics`` (the true path and attitude), ``sensors`` (noise, glitches,
+scenarios), ``waypoints`` (guidance-law flights chasing random waypoints, the ``waypoints``
+scenario), ``kinematics`` (the true path and attitude), ``sensors`` (noise, glitches,
 losses), ``mavlink_out`` (framing), ``truth`` (sidecar), ``fleet`` (putting it together)
 and ``cli``.
 """

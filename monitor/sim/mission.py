@@ -26,6 +26,9 @@ mission continues but keeps ≥ 40 m from the zone's edge):
 * ``return``: a straight approach towards the zone, then a 150–180° turn back whose
   closest point is 6–12 m outside the edge, and away.
 * ``level``: one straight level leg for the whole flight.
+* ``waypoints``: no segments at all: ``waypoints.fly_waypoints`` flies a guidance law
+  chasing random waypoints (an independent way of making the path; its truth labels are
+  read off the path).
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ import numpy as np
 from ..errors import ConfigError
 from .kinematics import G_M_S2, KinState, KinTrack, Segment, fly, transform
 from .spec import RANGES, TURN_RATE_DEG_S, VehicleParams, draw
+from .waypoints import fly_waypoints
 
 #: Margin the random part of a scenario flight keeps from the zone's edge (m).
 KEEP_OUT_MARGIN_M = 40.0
@@ -434,8 +438,10 @@ def plan_flight(params: VehicleParams, rng: np.random.Generator, split: str,
                 scenario: str, duration_s: float,
                 zone: tuple[float, float, float]) -> tuple[KinTrack, dict]:
     """Fly one vehicle's mission; returns its true path (before gusts) and a summary."""
-    start = start_state(params, rng)
     end_s = duration_s + 1.0
+    if scenario == "waypoints":
+        return fly_waypoints(params, rng, end_s), {}
+    start = start_state(params, rng)
     if scenario == "random":
         planner = RandomPlanner(params, rng, split)
         return fly(params, start, planner, end_s), {}

@@ -50,7 +50,7 @@ from ..errors import ConfigError
 from ..messages import FLIGHT_STATES
 
 VEHICLE_TYPES = ("multicopter", "fixed_wing")
-SCENARIOS = ("random", "breach", "nearmiss", "return", "level")
+SCENARIOS = ("random", "breach", "nearmiss", "return", "level", "waypoints")
 PARAM_SETS = ("train", "test")
 
 #: Zone used by the geofence scenarios when ``SimSpec.zone`` is None (E, N, radius) m.
@@ -93,7 +93,7 @@ class SimSpec:
     rate_hz: float = 10.0                  # position/attitude/pressure/imu rate
     vehicle_types: tuple[str, ...] = ("multicopter", "fixed_wing")   # cycled per vehicle
     sensors: SensorSpec = field(default_factory=SensorSpec)
-    scenario: str = "random"               # random | breach | nearmiss | return | level
+    scenario: str = "random"               # random | breach | nearmiss | return | level | waypoints
     zone: tuple[float, float, float] | None = None   # (centre_e_m, centre_n_m, radius_m)
     home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)  # lat, lon, alt AMSL
     start_unix_s: float = 1.7e9            # UNIX time of the flight start in tlogs
