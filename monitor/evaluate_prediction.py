@@ -421,7 +421,7 @@ def format_table(summary: dict[str, Any]) -> str:
               f"{'model':<22}" + "".join(f"{s:>9}" for s in FLIGHT_STATES)]
     for v, per in summary["by_state"].items():
         lines.append(f"{v:<22}" + "".join(f"{per['truth_state'][s]:9.2f}" for s in FLIGHT_STATES))
-    lines += ["", "coverage of the default envelope by TRUE state (horizons 1, 3, 5, 10 s):"]
+    lines += ["", "coverage of the default envelope by TRUE state (horizons 1, 2, …, 10 s):"]
     if DEFAULT_VARIANT in summary["coverage"]:
         cov = summary["coverage"][DEFAULT_VARIANT]
         for s in FLIGHT_STATES:
@@ -696,7 +696,7 @@ def format_db_self(result: dict[str, Any]) -> str:
 
 # ------------------------------------------------------------------------------- CLI
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--flights", type=int, default=8, help="simulated test flights (default 8)")
+    p.add_argument("--flights", type=int, default=24, help="simulated test flights (default 24: 48 vehicles)")
     p.add_argument("--vehicles", type=int, default=2, help="vehicles per flight (default 2)")
     p.add_argument("--duration", type=float, default=240.0, help="seconds per flight (default 240)")
     p.add_argument("--seed", type=int, default=9000, help="first flight seed (default 9000, never trained on)")
