@@ -255,15 +255,19 @@ def test_glitches_jump_tens_of_metres_and_come_back():
     assert np.median(err) < 0.1               # ... and otherwise exact (3 ms send delay)
 
 
-def test_replay_through_the_converter_matches_truth():
-    spec = SimSpec(vehicles=2, seed=6, duration_s=120.0,
+@pytest.mark.parametrize("scenario", ["random", "waypoints"])
+def test_replay_through_the_converter_matches_truth(scenario):
+    spec = SimSpec(vehicles=2, seed=6, duration_s=120.0, scenario=scenario,
                    sensors=SensorSpec(glitches=False))
     stream, truths = simulate(spec)
     counts: dict[str, int] = {}
     samples = list(samples_from_mavlink(stream, counts))
     assert counts == {}
     frame = LocalFrame(*spec.home)
+    assert {tr.vehicle_type for tr in truths} == {"multicopter", "fixed_wing"}
     for tr in truths:
+        assert set(tr.state.tolist()) <= set(FLIGHT_STATES) and "level" in set(tr.state)
+        assert np.all(np.diff(tr.seg_index) >= 0)
         mine = [s for s in samples if s.vehicle_id == tr.system_id]
         assert len(mine) == int((tr.sent == 1).sum())
         t = np.array([s.t_s for s in mine])
@@ -487,31 +491,6 @@ def test_merging_short_runs_leaves_none(pieces, min_len):
         assert (ends - starts).min() >= min_len
     if (runs(labels)[1] - runs(labels)[0]).min() >= min_len:
         np.testing.assert_array_equal(merged, labels)       # nothing to merge, unchanged
-
-
-def test_waypoints_scenario_through_the_converter():
-    spec = SimSpec(vehicles=2, seed=6, duration_s=90.0, scenario="waypoints",
-                   sensors=SensorSpec(glitches=False))
-    stream, truths = simulate(spec)
-    counts: dict[str, int] = {}
-    samples = list(samples_from_mavlink(stream, counts))
-    assert counts == {}
-    frame = LocalFrame(*spec.home)
-    assert {tr.vehicle_type for tr in truths} == {"multicopter", "fixed_wing"}
-    for tr in truths:
-        mine = [s for s in samples if s.vehicle_id == tr.system_id]
-        sent = int((tr.sent == 1).sum())
-        # At most one sample more, at the very start: the converter's doing, not the
-        # scenario's (the random flight of this seed has it too).
-        assert sent <= len(mine) <= sent + 1 and sent > 0.9 * len(tr)
-        t = np.array([s.t_s for s in mine])
-        e, n, _u = frame.to_enu([s.lat_deg for s in mine], [s.lon_deg for s in mine],
-                                [s.alt_m for s in mine])
-        err = np.hypot(e - np.interp(t, tr.t_unix_s, tr.e_m),
-                       n - np.interp(t, tr.t_unix_s, tr.n_m))
-        assert np.median(err) < 3.0
-        assert set(tr.state.tolist()) <= set(FLIGHT_STATES) and "level" in set(tr.state)
-        assert np.all(np.diff(tr.seg_index) >= 0)
 
 
 def test_cli_writes_a_waypoints_tlog(tmp_path, capsys):
