@@ -157,11 +157,8 @@ def fading_arcs(v_h: np.ndarray, omegas: np.ndarray, taus: np.ndarray, fade_s: n
     mid = (np.arange(n) + 0.5) * dt
     fade = np.asarray(fade_s, dtype=float)[:, None]
     w = np.asarray(omegas, dtype=float)[:, None]
-    if omega_end is None:
-        theta = theta0 + w * (fade * (1.0 - np.exp(-mid / fade)))
-    else:
-        w_end = np.asarray(omega_end, dtype=float)[:, None]
-        theta = theta0 + w_end * mid + (w - w_end) * (fade * (1.0 - np.exp(-mid / fade)))
+    w_end = np.zeros_like(w) if omega_end is None else np.asarray(omega_end, dtype=float)[:, None]
+    theta = theta0 + w_end * mid + (w - w_end) * (fade * (1.0 - np.exp(-mid / fade)))
     k = len(fade)
     en = np.zeros((k, n + 1, 2))
     np.cumsum(speed * dt * np.cos(theta), axis=1, out=en[:, 1:, 0])
