@@ -108,7 +108,8 @@ class KinTrack:
                         float(self.groundspeed_m_s[i]))
 
 
-def _wrap_pi(a: float) -> float:
+def wrap_pi(a: float) -> float:
+    """An angle (rad) wrapped into [-π, π)."""
     return (a + math.pi) % _TWO_PI - math.pi
 
 
@@ -211,6 +212,18 @@ def fly(params: VehicleParams, start: KinState, planner: Planner, duration_s: fl
         else np.zeros(0),
         wind_en_m_s=(we, wn), segments=tuple(segments), seg_start_s=t0 + starts * dt,
     )
+
+
+def start_state(params: VehicleParams, rng: np.random.Generator, near_home_m: float = 200.0,
+                ) -> KinState:
+    """Where a flight starts: within ``near_home_m`` of home, a random course, 10–60 m above
+    the type's minimum altitude, at cruise speed."""
+    radius = near_home_m * math.sqrt(rng.random())
+    ang = rng.uniform(0.0, 2.0 * math.pi)
+    course = rng.uniform(-math.pi, math.pi)
+    alt = rng.uniform(params.min_alt_m + 10.0, params.min_alt_m + 60.0)
+    speed = params.cruise_speed_m_s
+    return KinState(0.0, radius * math.sin(ang), radius * math.cos(ang), alt, course, speed)
 
 
 def transform(track: KinTrack, rotate_rad: float, shift_en_m: tuple[float, float]) -> KinTrack:

@@ -40,16 +40,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ConfigError
-from .kinematics import G_M_S2, KinState, KinTrack, Segment, fly, transform
+from .kinematics import G_M_S2, KinState, KinTrack, Segment, fly, start_state, transform, wrap_pi
 from .spec import RANGES, TURN_RATE_DEG_S, VehicleParams, draw
 from .waypoints import fly_waypoints
 
 #: Margin the random part of a scenario flight keeps from the zone's edge (m).
 KEEP_OUT_MARGIN_M = 40.0
-
-
-def _wrap_pi(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 class SegmentMaker:
@@ -238,7 +234,7 @@ class RandomPlanner:
         # Head for home when far out (only from a straight leg: turns need straight legs).
         if self.home_return and straight_prev and math.hypot(st.e_m, st.n_m) > p.max_home_m:
             bearing = math.atan2(-st.e_m, -st.n_m)
-            diff = _wrap_pi(bearing - st.course_rad)
+            diff = wrap_pi(bearing - st.course_rad)
             if abs(math.degrees(diff)) > 30.0:
                 angle = min(170.0, max(35.0, abs(math.degrees(diff))))
                 return [m.turn(speed, angle, 1 if diff >= 0 else -1)]
@@ -361,7 +357,7 @@ def _place(script: _Script, track: KinTrack, zone: tuple[float, float, float],
     i_ref = min(i_ref, len(track.t_s) - 1)
     for _ in range(60):
         bearing = rng.uniform(-math.pi, math.pi)   # course of the reference leg, placed
-        rot = _wrap_pi(bearing - float(track.course_rad[i_ref]))
+        rot = wrap_pi(bearing - float(track.course_rad[i_ref]))
         rotated = transform(track, rot, (0.0, 0.0))
         ue, un = math.sin(bearing), math.cos(bearing)       # along the reference leg
         ne, nn = un, -ue                                      # to its right
@@ -422,16 +418,6 @@ def _place(script: _Script, track: KinTrack, zone: tuple[float, float, float],
             continue
         return rot, shift
     return None
-
-
-def start_state(params: VehicleParams, rng: np.random.Generator, near_home_m: float = 200.0,
-                ) -> KinState:
-    radius = near_home_m * math.sqrt(rng.random())
-    ang = rng.uniform(0.0, 2.0 * math.pi)
-    course = rng.uniform(-math.pi, math.pi)
-    alt = rng.uniform(params.min_alt_m + 10.0, params.min_alt_m + 60.0)
-    speed = params.cruise_speed_m_s
-    return KinState(0.0, radius * math.sin(ang), radius * math.cos(ang), alt, course, speed)
 
 
 def plan_flight(params: VehicleParams, rng: np.random.Generator, split: str,

@@ -87,7 +87,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .kinematics import DT_S, G_M_S2, KinTrack, Segment
+from .kinematics import DT_S, G_M_S2, KinTrack, Segment, start_state, wrap_pi
 from .spec import STATE_CODE, VehicleParams
 
 _TWO_PI = 2.0 * math.pi
@@ -115,10 +115,6 @@ HOVER_S = (1.0, 4.0)
 KEEP_ALT_SHARE = 0.45
 ALT_MARGIN_M = 10.0
 FW_MIN_AIRSPEED_M_S = 13.0
-
-
-def _wrap_pi(a: float) -> float:
-    return (a + math.pi) % _TWO_PI - math.pi
 
 
 def _cross_right(ae: float, an: float, be: float, bn: float) -> float:
@@ -174,7 +170,7 @@ class WaypointMaker:
         end_n = from_n_m + length * math.cos(heading)
         if math.hypot(end_e, end_n) > p.max_home_m:
             home = math.atan2(-from_e_m, -from_n_m)
-            diff = math.degrees(_wrap_pi(home - bearing_rad)) + jitter
+            diff = math.degrees(wrap_pi(home - bearing_rad)) + jitter
             sign = 1.0 if diff >= 0.0 else -1.0
             turn = min(TURN_DEG[1], max(TURN_DEG[0], abs(diff)))
             heading = bearing_rad + sign * math.radians(turn)
@@ -309,7 +305,7 @@ def _fly_fixed_wing(params: VehicleParams, rng: np.random.Generator, steps: int,
         if course_prev is None:
             course_unwrapped, dcourse = course, 0.0
         else:
-            dcourse = _wrap_pi(course - course_prev)
+            dcourse = wrap_pi(course - course_prev)
             course_unwrapped += dcourse
         course_prev = course
         rows[step] = (e, n, u, ve, vn, vz, course_unwrapped, vg, phi)
@@ -517,7 +513,7 @@ def _fly_multicopter(params: VehicleParams, rng: np.random.Generator, steps: int
             if abs(r - orbit_radius) < 0.2 * orbit_radius + 2.0:
                 captured = True
             if captured:
-                orbit_turned = max(0.0, orbit_turned + d * _wrap_pi(gamma - gamma_prev))
+                orbit_turned = max(0.0, orbit_turned + d * wrap_pi(gamma - gamma_prev))
             gamma_prev = gamma
             orbit_time += dt
             cap = (wp.loiter_turns + 1.5) * _TWO_PI * orbit_radius / orbit_speed + 60.0
@@ -534,7 +530,7 @@ def _fly_multicopter(params: VehicleParams, rng: np.random.Generator, steps: int
         vz_dem = math.copysign(min(rate, abs(dh) / g.height_tau_s,
                                    sqrt(1.4 * g.accel_z_max_m_s2 * abs(dh))), dh)
         az = max(-g.accel_z_max_m_s2, min(g.accel_z_max_m_s2, (vz_dem - vz) / 0.3))
-        yaw += max(-yaw_step, min(yaw_step, _wrap_pi(yaw_target - yaw) / 0.3 * dt))
+        yaw += max(-yaw_step, min(yaw_step, wrap_pi(yaw_target - yaw) / 0.3 * dt))
 
         e += ve * dt + 0.5 * acc_e * dt * dt
         n += vn * dt + 0.5 * acc_n * dt * dt
@@ -679,11 +675,8 @@ def fly_waypoints(params: VehicleParams, rng: np.random.Generator,
                   duration_s: float) -> KinTrack:
     """One vehicle's flight chasing random waypoints from near home, ``duration_s`` long."""
     fixed_wing = params.vehicle_type == "fixed_wing"
-    radius = 200.0 * math.sqrt(rng.random())
-    bearing = rng.uniform(0.0, _TWO_PI)
-    course = rng.uniform(-math.pi, math.pi)
-    alt = rng.uniform(params.min_alt_m + ALT_MARGIN_M, params.min_alt_m + 60.0)
-    start = (radius * math.sin(bearing), radius * math.cos(bearing), alt, course)
+    s = start_state(params, rng)
+    start = (s.e_m, s.n_m, s.u_m, s.course_rad)
     dt = DT_S
     steps = int(math.ceil(duration_s / dt)) + 1
     fly = _fly_fixed_wing if fixed_wing else _fly_multicopter
