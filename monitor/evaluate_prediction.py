@@ -2,7 +2,8 @@
 
 In: simulator flights (``--flights N --seed S --param-ranges test``; ``--scenario
 waypoints`` for flights from the independent guidance-law generator ``sim.waypoints``
-instead of the scripted segments the predictors were tuned on), run through the
+instead of the scripted segments the predictors were tuned on, ``stopgo`` for the
+scripted missions whose multicopters brake and stop), run through the
 service's own ``VehiclePipeline`` (preprocessing, classifier, the default predictor and
 its envelope), with every other predictor asked on the same track at every
 ``--stride`` seconds; or a history database with the truth of the replayed log
@@ -58,8 +59,8 @@ BASELINES = ("constant_velocity", "kf_cv", "kf_ca", "coordinated_turn", "imm")
 SINGLE_BASELINES = ("coordinated_turn", "imm")
 DEFAULT_VARIANT = "state_aware"
 #: Simulator scenarios the prediction is scored on: the scripted segments of ``sim.mission``
-#: (``random``) or the independent guidance-law flights of ``sim.waypoints``.
-EVAL_SCENARIOS = ("random", "waypoints")
+#: (``random``, ``stopgo``) or the independent guidance-law flights of ``sim.waypoints``.
+EVAL_SCENARIOS = ("random", "waypoints", "stopgo")
 REPORT_HORIZONS_S = (1.0, 3.0, 5.0, 10.0)
 
 
@@ -111,11 +112,12 @@ class StepContext:
 
 def sim_flights(n_flights: int, seed: int, param_ranges: str, vehicles: int = 2,
                 duration_s: float = 240.0, rates_hz: Iterable[float] = (10.0, 5.0, 2.0, 4.0),
-                scenario: str = "random") -> Iterator[tuple[Any, list]]:
+                scenario: str = "random", stopgo_every: int = 0) -> Iterator[tuple[Any, list]]:
     """Varied simulator flights: both vehicle types, several link rates, all sensor
     errors on (noise, bias, glitches, dropouts, wind); a third of them without reported
     velocity (``zero_velocity``, as some autopilots send). ``scenario`` is the simulator's
-    (``EVAL_SCENARIOS``). Yields (spec, (messages, truths))."""
+    (``EVAL_SCENARIOS``); with ``stopgo_every`` = k, every k-th flight flies ``stopgo``
+    instead (training's mix). Yields (spec, (messages, truths))."""
     from .sim import SimSpec, simulate
 
     rates = tuple(rates_hz)
@@ -124,7 +126,8 @@ def sim_flights(n_flights: int, seed: int, param_ranges: str, vehicles: int = 2,
                        rate_hz=rates[i % len(rates)],
                        vehicle_types=("multicopter", "fixed_wing") if i % 2 == 0 else ("fixed_wing", "multicopter"),
                        param_ranges=param_ranges, zero_velocity=(i % 3 == 2),
-                       sysid_base=1 + (i % 50), scenario=scenario)
+                       sysid_base=1 + (i % 50),
+                       scenario="stopgo" if stopgo_every and i % stopgo_every == stopgo_every - 1 else scenario)
         yield spec, simulate(spec)
 
 
@@ -702,8 +705,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=9000, help="first flight seed (default 9000, never trained on)")
     p.add_argument("--param-ranges", default="test", choices=["train", "test"])
     p.add_argument("--scenario", default="random", choices=list(EVAL_SCENARIOS),
-                   help="simulated flights: random (scripted segments, default) or waypoints "
-                        "(an independent guidance-law generator)")
+                   help="simulated flights: random (scripted segments, default), stopgo (random, with "
+                        "multicopters braking and stopping, as in training) or waypoints (an independent "
+                        "guidance-law generator)")
     p.add_argument("--stride", type=float, default=0.5, help="seconds between scored predictions")
     p.add_argument("--classifier", help="classifier plugin (default: the config's)")
     p.add_argument("--variants", help="comma-separated subset of: " + ", ".join(VARIANTS))

@@ -7,7 +7,10 @@ states, the state-aware predictor's weights and spreads) and
 ``monitor/models/pred_envelope.{npz,json}`` (split-conformal tables of every predictor
 variant, per recognised state, horizon and link-rate bucket).
 
-Three disjoint sets of flights, all from the ``train`` ranges, seeds ``--seed + k``:
+Three disjoint sets of flights, all from the ``train`` ranges, seeds ``--seed + k``; every
+``--stopgo-every``-th fitting and calibration flight (default: every second) flies the
+``stopgo`` mission, whose multicopters brake into corners and stop as they do between
+waypoints (the independent ``waypoints`` generator showed the plain missions never do):
 
 1. ``--flights`` fitting flights: each vehicle's cleaned track and recognised state are
    logged once; the BP networks learn one-step kinematic changes (inputs from the track,
@@ -21,7 +24,7 @@ Three disjoint sets of flights, all from the ``train`` ranges, seeds ``--seed + 
    never touched here.
 
 The shipped files are the output of ``uavmon train predictors`` with its defaults (16
-fitting + 12 calibration flights of 2 vehicles x 300 s, seed 100; about 9 minutes here,
+fitting + 12 calibration flights of 2 vehicles x 300 s, seed 100; about 6 minutes here,
 deterministic); the command and seed are recorded in the JSON headers.
 """
 
@@ -506,6 +509,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calibration-flights", type=int, default=12, help="held-out calibration flights (default 12)")
     p.add_argument("--vehicles", type=int, default=2, help="vehicles per flight (default 2)")
     p.add_argument("--duration", type=float, default=300.0, help="seconds per flight (default 300)")
+    p.add_argument("--stopgo-every", type=int, default=2, metavar="K",
+                   help="every K-th fitting and calibration flight flies the stopgo scenario "
+                        "(multicopters braking into corners and stopping; 0: none; default 2)")
     p.add_argument("--classifier", help="classifier plugin the states come from (default: the config's)")
     p.add_argument("--out", default="", help="folder for the model files (default: the shipped monitor/models)")
     p.add_argument("--skip-calibration", action="store_true", help="write the networks and weights only")
@@ -516,15 +522,17 @@ def run(args: argparse.Namespace) -> int:
     from .envelope import MODELS_DIR, save_calibration
     from plugins import bpnet, state_aware as sa
 
-    if args.flights < 2 or args.calibration_flights < 1 or args.vehicles < 1 or args.duration < 60:
-        raise ConfigError("--flights >= 2, --calibration-flights >= 1, --vehicles >= 1, --duration >= 60 s")
+    if (args.flights < 2 or args.calibration_flights < 1 or args.vehicles < 1 or args.duration < 60
+            or args.stopgo_every < 0):
+        raise ConfigError("--flights >= 2, --calibration-flights >= 1, --vehicles >= 1, --duration >= 60 s, "
+                          "--stopgo-every >= 0")
     out = Path(args.out) if args.out else MODELS_DIR
     out.mkdir(parents=True, exist_ok=True)
     command = "uavmon train predictors " + " ".join(sys.argv[3:])
     t0 = time.time()
     print(f"fitting flights: {args.flights} x {args.vehicles} vehicles, seeds {args.seed}..", flush=True)
-    logs = log_flights(ev.sim_flights(args.flights, args.seed, "train", args.vehicles, args.duration),
-                       args.classifier, progress=True)
+    logs = log_flights(ev.sim_flights(args.flights, args.seed, "train", args.vehicles, args.duration,
+                                      stopgo_every=args.stopgo_every), args.classifier, progress=True)
 
     # BP networks: one per true state and one for all states (Table IV: 7-8-4, ReLU, lr 0.001).
     x, y, tstate, _rstate = bp_dataset(logs)
@@ -569,7 +577,7 @@ def run(args: argparse.Namespace) -> int:
         arrays[f"sa__remaining_{kind}_deg"] = np.asarray(tab, dtype=float)
     header = {"format": bpnet.PREDICTORS_FORMAT, "version": bpnet.PREDICTORS_VERSION,
               "command": command, "seed": args.seed, "flights": args.flights, "vehicles": args.vehicles,
-              "duration_s": args.duration, "param_ranges": "train",
+              "duration_s": args.duration, "param_ranges": "train", "stopgo_every": args.stopgo_every,
               "bp_inputs": list(bpnet.INPUT_NAMES), "bp_outputs": list(bpnet.OUTPUT_NAMES),
               "bp_step_s": BP_STEP_S, "bp_horizons_s": list(sa.WEIGHT_HORIZONS_S),
               "bp_hidden": bpnet.N_HIDDEN, "bp_learning_rate": 0.001, "bp_activation": "relu",
@@ -586,12 +594,14 @@ def run(args: argparse.Namespace) -> int:
     if not args.skip_calibration:
         seed_cal = args.seed + args.flights
         print(f"calibration flights: {args.calibration_flights}, seeds {seed_cal}..", flush=True)
-        tables, _rec = calibrate(ev.sim_flights(args.calibration_flights, seed_cal, "train", args.vehicles,
-                                                args.duration), tuple(ev.VARIANTS), args.classifier, progress=True,
+        flights = ev.sim_flights(args.calibration_flights, seed_cal, "train", args.vehicles, args.duration,
+                                 stopgo_every=args.stopgo_every)
+        tables, _rec = calibrate(flights, tuple(ev.VARIANTS), args.classifier, progress=True,
                                   model_path=str(out / "predictors.npz"))
         save_calibration(out / "pred_envelope.npz", tables,
                          {"command": command, "seed": seed_cal, "flights": args.calibration_flights,
-                          "param_ranges": "train", "score": "|true - centre| / sigma_m"})
+                          "param_ranges": "train", "stopgo_every": args.stopgo_every,
+                          "score": "|true - centre| / sigma_m"})
         print(f"wrote {out / 'pred_envelope.npz'}", flush=True)
     print(f"done in {time.time() - t0:.0f} s")
     return 0

@@ -606,7 +606,7 @@ def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_veloci
     of a speed-weighted line through the course angles of the window's velocities
     (unbiased for a steady turn, unlike the curvature of a position quadratic); its
     rate ``omega_dot`` from the curvature of a quadratic through them (``with_rates``;
-    otherwise 0, which saves a fit). ``omega_now``, ``omega_dot_now``: ``body_turn_rate``, else
+    otherwise 0, which saves a fit). ``a_long``: the slope of a line through the speeds. ``omega_now``, ``omega_dot_now``: ``body_turn_rate``, else
     ``omega_recent`` and 0.
     """
     rows = track.tail(window_s)
@@ -656,9 +656,7 @@ def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_veloci
         if with_rates and use.sum() >= 12:
             hc2 = weighted_polyfit(tu, heading, w2, 2)
             omega_dot = float(np.clip(2.0 * hc2[2], -0.2, 0.2))
-        if with_rates:
-            sc = weighted_polyfit(tu, sp_series[use], np.ones(len(tu)), 1)
-            a_long = float(sc[1])
+        a_long = float(weighted_polyfit(tu, sp_series[use], np.ones(len(tu)), 1)[1])
     if not reported and keep.sum() >= 5 and sp > 1.0:
         # No usable reported velocity: a turning arc through the positions (five parameters
         # where a quadratic has six, so a steadier end slope; a line's lags in a turn).

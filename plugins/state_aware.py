@@ -26,7 +26,9 @@ The recognised state chooses the models' parameters and weights them:
   before the course does, else the newest second's); ``ct_now_fade`` and
   ``ct_recent_fade``: those two fading within ``QUICK_FADE_S`` (a turn rolling out);
   ``ct_trend``: the turn rate of now heading for ``trend_omega`` (where the roll rate says
-  it is going) with the time constant ``TREND_TAU_S``.
+  it is going) with the time constant ``TREND_TAU_S``; ``cv_accel``: straight on, braking
+  or speeding up at the rate the speeds' slope gives (``along_track_m``: a multicopter
+  braking into a waypoint stops).
 * Vertical candidates: ``vz`` (the current vertical speed held), ``vz_fade`` (fading
   with ``fade_s``), ``hold`` (level off now).
 * Centre at horizon h: ``Σ_m w_h[state, phase, h, m] c_m(h)`` and likewise vertically,
@@ -38,7 +40,7 @@ The recognised state chooses the models' parameters and weights them:
   below (straight goes straight, turns end, orbits orbit).
 * Spread: ``sigma(h)² = Σ_j b[state, phase, h, j] x_j`` over ``SIGMA_FEATURES`` (a
   constant, (speed·|ω|)², speed², the fit residual², (speed·|ω_now|)², (speed·|ω_trend −
-  ω_now|)²), with
+  ω_now|)², a_long²), with
   non-negative coefficients fitted by least squares to the squared training errors of
   the same cell: a fast vehicle in a sharp turn, whose turn may end anywhere within the
   horizon, gets a wider spread than a slow one in the same state.
@@ -62,7 +64,7 @@ from plugins.bpnet import DEFAULT_MODEL_PATH, load_predictor_models
 from plugins.kalman import Kinematics, arcs, estimate_kinematics, track_velocities
 
 H_MODELS = ("cv", "ct", "ct_fade", "orbit", "ct_rest", "orbit_rest", "ct_recent", "ct_now", "ct_now_fade",
-            "ct_recent_fade", "ct_trend")
+            "ct_recent_fade", "ct_trend", "cv_accel")
 V_MODELS = ("vz", "vz_fade", "hold")
 WEIGHT_KEYS = FLIGHT_STATES + ("any",)
 #: Horizons the weight tables are given at; other horizons are interpolated.
@@ -108,19 +110,31 @@ ENDING_RATIO = 0.4
 STARTING_RATE_DEG_S = 6.0
 DEFAULT_WEIGHTS = _default_weights()
 SIGMA_FEATURES = ("1", "(speed*omega)^2", "speed^2", "resid^2", "(speed*omega_now)^2",
-                  "(speed*(omega_trend-omega_now))^2")
+                  "(speed*(omega_trend-omega_now))^2", "a_long^2")
 #: Time constant (s) of the quickly fading turns ``ct_now_fade`` and ``ct_recent_fade``.
 QUICK_FADE_S = 1.0
 #: Time constant (s) with which the turn rate of now goes where its rate of change points: a
 #: bank's response to the autopilot (0.3–0.9 s in the simulator's airframes).
 TREND_TAU_S = 0.8
+#: Longest time (s) ``cv_accel`` keeps speeding up at the measured rate.
+ACCEL_HOLD_S = 2.0
 #: Spread coefficients when no trained table is shipped: an RMS error growing with the
 #: horizon, plus the fit residual.
-DEFAULT_SIGMA_COEF = np.array([[(0.5 + 0.15 * h + 0.06 * h * h) ** 2, 0.0, 0.0, 1.0, 0.0, 0.0]
+DEFAULT_SIGMA_COEF = np.array([[(0.5 + 0.15 * h + 0.06 * h * h) ** 2, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
                                for h in WEIGHT_HORIZONS_S])
 
 
 # ------------------------------------------------------------------------- pure core
+def along_track_m(taus: np.ndarray, speed: float, a_long: float) -> np.ndarray:
+    """Distance flown after ``taus`` at ``speed`` changing at ``a_long``: braking ends in a
+    stop, speeding up lasts at most ``ACCEL_HOLD_S``."""
+    if a_long < 0.0:
+        t = np.minimum(taus, speed / -a_long)
+        return speed * t + 0.5 * a_long * t * t
+    t = np.minimum(taus, ACCEL_HOLD_S)
+    return speed * taus + a_long * t * (taus - 0.5 * t)
+
+
 def fit_circle(points: np.ndarray) -> tuple[np.ndarray, float, float]:
     """Algebraic (Kåsa) least-squares circle through (N, 2) points: centre, radius, RMS."""
     x, y = points[:, 0], points[:, 1]
@@ -279,7 +293,7 @@ def sigma_features(k: Kinematics) -> np.ndarray:
     """The regressors of the spread model (``SIGMA_FEATURES``)."""
     v = k.speed_h
     return np.array([1.0, (v * effective_omega(k)) ** 2, v * v, k.resid ** 2, (v * k.omega_now) ** 2,
-                     (v * (trend_omega(k) - k.omega_now)) ** 2])
+                     (v * (trend_omega(k) - k.omega_now)) ** 2, k.a_long ** 2])
 
 
 def expected_remaining_deg(turned_deg: float, table: np.ndarray) -> float:
@@ -319,8 +333,10 @@ def candidates(track: Track, k: Kinematics, taus: np.ndarray, fade_s: float = 4.
     ct_fade, ct_rest = fading[0], (fading[1] if abs(omega) > 1e-3 else const[0])
     orbits = orbit_path(track, k, taus, math.radians(orbit_min_turn_deg), exit_after_rad=to_come, omega=omega)
     orbit, orbit_rest = orbits if orbits is not None else (const[1], ct_rest)
+    heading = v_h / k.speed_h if k.speed_h > 0.1 else np.zeros(2)
+    cv_accel = p0 + along_track_m(taus, k.speed_h, k.a_long)[:, None] * heading
     horiz = np.stack([const[0], const[1], ct_fade, orbit, ct_rest, orbit_rest, const[2], const[3], fading[2],
-                      fading[3], fading[4]])
+                      fading[3], fading[4], cv_accel])
     u0, vz = k.p0[2], k.v[2]
     vert = np.stack([u0 + vz * taus, u0 + vz * fade_integral(taus, fade_s), np.full(len(taus), u0)])
     return horiz, vert

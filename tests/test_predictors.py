@@ -11,7 +11,7 @@ import pytest
 from monitor import registry
 from monitor.errors import ModelFileError
 from monitor.protocols import PredictedPath, Predictor
-from monitor.track import COLUMNS, Track
+from monitor.track import COL, COLUMNS, Track
 from plugins.adams import AdamsPredictor, adams_integrate
 from plugins.bpnet import DEFAULT_MODEL_PATH, BPNetPredictor, rollout
 from plugins.kalman import (CoordinatedTurnPredictor, IMMPredictor, KalmanCAPredictor,
@@ -227,7 +227,6 @@ def test_kinematics_without_reported_velocity_fit_the_arc():
 def _with_body_rates(track: Track, yaw_rate: float, roll: float = 0.0, roll_rate: float = math.nan) -> Track:
     """The same track with the given roll, no pitch, and gyro rates for a (clockwise) yaw
     rate and a roll rate (none: NaN, no roll gyro)."""
-    from monitor.track import COL
 
     out = Track(600)
     for row in track.tail(1e9):
@@ -289,6 +288,37 @@ def test_fading_arcs_go_from_one_turn_rate_to_another():
     onset = fading_arcs(v, np.array([0.0]), taus, np.array([0.8]), omega_end=np.array([0.2]))[0]
     heading = np.unwrap(np.arctan2(*np.diff(onset, axis=0).T[::-1]))
     assert np.diff(heading)[-1] / 0.5 == pytest.approx(0.2, abs=2e-3)  # settled at the new rate
+
+
+def test_along_track_brakes_to_a_stop_and_speeds_up_for_a_while():
+    from plugins.state_aware import ACCEL_HOLD_S, along_track_m
+
+    taus = np.arange(0.5, 10.01, 0.5)
+    braking = along_track_m(taus, 8.0, -2.0)  # stops after 4 s, 16 m on
+    np.testing.assert_allclose(braking[taus >= 4.0], 16.0)
+    assert np.all(np.diff(braking[taus <= 4.0]) > 0)
+    np.testing.assert_allclose(along_track_m(taus, 8.0, 0.0), 8.0 * taus)
+    speeding = along_track_m(taus, 8.0, 1.0)
+    late = taus > ACCEL_HOLD_S
+    np.testing.assert_allclose(np.diff(speeding[late]) / 0.5, 8.0 + ACCEL_HOLD_S)  # then held
+
+
+def test_a_braking_track_gets_a_braking_candidate():
+    from plugins.state_aware import H_MODELS, candidates
+
+    t = np.arange(0.0, 3.01, 0.1)
+    speed = 10.0 - 2.0 * t  # braking at 2 m/s² heading east
+    rows = np.zeros((len(t), len(COL)))
+    rows[:, COL["t_s"]], rows[:, COL["e_m"]] = t, 10.0 * t - t * t
+    rows[:, COL["ve_m_s"]], rows[:, COL["u_m"]] = speed, 50.0
+    track = Track(64)
+    for r in rows:
+        track.append(r)
+    k = estimate_kinematics(track, 2.0, with_rates=False)
+    assert k.a_long == pytest.approx(-2.0, abs=0.05)
+    horiz, _ = candidates(track, k, np.array([1.0, 2.0, 5.0]), state="level")
+    stop_e = 21.0 + 4.0 ** 2 / 4.0  # now at 21 m, 4 m/s: 4 m to a stop
+    np.testing.assert_allclose(horiz[H_MODELS.index("cv_accel"), -1], [stop_e, 0.0], atol=0.3)
 
 
 def test_fit_circle_recovers_centre_and_radius():

@@ -85,6 +85,7 @@ def _check_definitions(truths):
         course = np.unwrap(np.arctan2(tr.ve_m_s, tr.vn_m_s))
         rate = np.zeros(len(tr))
         rate[1:] = np.degrees(np.diff(course) / np.diff(tr.t_unix_s))  # backward difference
+        rate[np.hypot(tr.ve_m_s, tr.vn_m_s) < 1.0] = 0.0  # no course in a hover
         last = tr.seg_index.max()
         for s in np.unique(tr.seg_index):
             if s == last:
@@ -338,6 +339,23 @@ def test_level_scenario_flies_one_straight_leg():
         assert set(tr.state.tolist()) == {"level"}
         course = np.unwrap(np.arctan2(tr.ve_m_s, tr.vn_m_s))
         assert np.degrees(np.ptp(course)) < 10.0
+
+
+def test_stopgo_multicopters_brake_hover_and_speed_up_within_their_limit():
+    _, truths = simulate(SimSpec(vehicles=2, seed=3, duration_s=600.0, rate_hz=10.0, scenario="stopgo",
+                                 vehicle_types=("multicopter", "fixed_wing"), sensors=QUIET))
+    mc = truths[0]
+    speed = np.hypot(mc.ve_m_s, mc.vn_m_s)
+    accel = np.diff(speed) / np.diff(mc.t_unix_s)
+    assert (speed < 0.3).sum() >= 20  # at least one hover of 2 s
+    assert accel.min() < -1.0 and accel.max() > 1.0
+    assert np.abs(accel).max() <= RANGES["multicopter"]["lat_accel"][1] * 0.9 + 0.05
+    assert {"turn", "level"} <= set(mc.state.tolist())
+    _check_definitions(truths)
+    # Fixed-wings fly the plain random mission.
+    _, plain = simulate(SimSpec(vehicles=2, seed=3, duration_s=600.0, rate_hz=10.0, scenario="random",
+                                vehicle_types=("multicopter", "fixed_wing"), sensors=QUIET))
+    np.testing.assert_array_equal(truths[1].e_m, plain[1].e_m)
 
 
 # ------------------------------------------------------- waypoints (guidance-law) flights

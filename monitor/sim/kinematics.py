@@ -10,7 +10,8 @@ The model is an autopilot following ground-track commands through first-order la
 
 * speed ``V̇ = (V_cmd − V)/τ_v`` (ground speed for a multicopter, airspeed for a
   fixed-wing, whose ground speed then follows the wind triangle
-  ``V_g = w_∥ + √(V_a² − w_⊥²)`` along its course);
+  ``V_g = w_∥ + √(V_a² − w_⊥²)`` along its course), within the segment's
+  ``accel_max_m_s2`` if it sets one;
 * vertical speed ``ż̇ = (vz_cmd − vz)/τ_z``;
 * turning: a multicopter's course rate lags its command, ``ω̇ = (ω_cmd − ω)/τ_ω``; a
   fixed-wing banks, ``φ̇ = (φ_cmd − φ)/τ_φ`` with ``φ_cmd = atan(V_g ω_cmd / g)`` clipped
@@ -58,6 +59,9 @@ class Segment:
     turn_rate_rad_s: float = 0.0
     radius_m: float = 0.0
     direction: int = 1  # circle: +1 clockwise, -1 counter-clockwise
+    #: Limit on the speed's rate of change (m/s²) on the way to ``speed_m_s`` (a braking
+    #: multicopter's); unlimited: the first-order response alone.
+    accel_max_m_s2: float = math.inf
 
 
 @dataclass
@@ -152,6 +156,7 @@ def fly(params: VehicleParams, start: KinState, planner: Planner, duration_s: fl
         last = steps if not math.isfinite(seg.duration_s) else \
             min(steps, step + max(1, int(math.ceil(seg.duration_s / dt - 1e-6))))
         v_cmd, vz_cmd, rate_cmd = seg.speed_m_s, seg.vz_m_s, seg.turn_rate_rad_s
+        dv_max = seg.accel_max_m_s2 * dt
         if is_circle:
             side = psi + sgn * half_pi
             ce, cn = e + seg.radius_m * sin(side), n + seg.radius_m * cos(side)
@@ -185,7 +190,8 @@ def fly(params: VehicleParams, start: KinState, planner: Planner, duration_s: fl
                 omega = G_M_S2 * tan(phi) / (vg if vg > 1.0 else 1.0)
             else:
                 omega += (omega_cmd - omega) * k_w
-            v += (v_cmd - v) * k_v
+            dv = (v_cmd - v) * k_v
+            v += dv if -dv_max <= dv <= dv_max else math.copysign(dv_max, dv)
             vz += (vz_cmd - vz) * k_z
             e += vg * sp * dt
             n += vg * cp * dt

@@ -26,6 +26,11 @@ mission continues but keeps ≥ 40 m from the zone's edge):
 * ``return``: a straight approach towards the zone, then a 150–180° turn back whose
   closest point is 6–12 m outside the edge, and away.
 * ``level``: one straight level leg for the whole flight.
+* ``stopgo``: a random mission in which multicopters also fly as they do between
+  waypoints: most turns are flown slowly after braking to 15–60 % of the cruise speed,
+  and half the level legs end in a stop and a 2–6 s hover; braking and speeding up again
+  are limited to 50–90 % of the airframe's horizontal acceleration. Fixed-wings fly the
+  plain random mission. ``uavmon train predictors`` flies it beside ``random``.
 * ``waypoints``: no segments at all: ``waypoints.fly_waypoints`` flies a guidance law
   chasing random waypoints (an independent way of making the path; its truth labels are
   read off the path).
@@ -64,10 +69,21 @@ class SegmentMaker:
             return max(13.0, p.cruise_speed_m_s * r.uniform(0.92, 1.08))
         return min(16.0, max(4.5, p.cruise_speed_m_s * r.uniform(0.85, 1.12)))
 
-    def level(self, duration_s: float | None = None, speed: float | None = None) -> Segment:
+    def level(self, duration_s: float | None = None, speed: float | None = None,
+              accel_max_m_s2: float = math.inf) -> Segment:
         d = self.rng.uniform(5.0, 30.0) if duration_s is None else duration_s
         s = self.cruise() if speed is None else speed
-        return Segment("level", s, 0.0, d)
+        return Segment("level", s, 0.0, d, accel_max_m_s2=accel_max_m_s2)
+
+    def braked(self, speed: float, stop: bool) -> list[Segment]:
+        """A multicopter's slow corner (brake, turn at the slow speed) or its stop and
+        hover (``stop``), then back to ``speed``, within part of its horizontal acceleration."""
+        r, tau = self.rng, self.p.tau_speed_s
+        a_max = self.p.lat_accel_max_m_s2 * r.uniform(0.5, 0.9)
+        slow = 0.0 if stop else max(1.0, speed * r.uniform(0.15, 0.6))
+        brake = self.level((speed - slow) / a_max + 2.0 * tau + r.uniform(2.0, 6.0 if stop else 2.0), slow, a_max)
+        away = self.level((speed - slow) / a_max + r.uniform(3.0, 10.0), speed, a_max)
+        return [brake, away] if stop else [brake, self.turn(slow), away]
 
     def vertical(self, up: bool, headroom_m: float, speed: float) -> Segment | None:
         p, r = self.p, self.rng
@@ -140,8 +156,10 @@ class RandomPlanner:
     """
 
     def __init__(self, params: VehicleParams, rng: np.random.Generator, split: str,
-                 keep_out: tuple[float, float, float] | None = None, home_return: bool = True):
+                 keep_out: tuple[float, float, float] | None = None, home_return: bool = True,
+                 stops: bool = False):
         self.maker = SegmentMaker(params, rng, split)
+        self.stops = stops and params.vehicle_type == "multicopter"
         self.p = params
         self.rng = rng
         self.keep_out = keep_out
@@ -242,7 +260,11 @@ class RandomPlanner:
         if pick == "circle":
             return list(m.circle_pair())
         if pick == "turn":
+            if self.stops and r.random() < 0.7:
+                return m.braked(speed, stop=False)
             return [m.turn(speed)]
+        if self.stops and pick == "level" and r.random() < 0.5:
+            return [m.level(speed=speed)] + m.braked(speed, stop=True)
         seg: Segment | None = None
         if pick == "climb":
             seg = m.vertical(True, p.max_alt_m - st.u_m, speed)
@@ -428,8 +450,8 @@ def plan_flight(params: VehicleParams, rng: np.random.Generator, split: str,
     if scenario == "waypoints":
         return fly_waypoints(params, rng, end_s), {}
     start = start_state(params, rng)
-    if scenario == "random":
-        planner = RandomPlanner(params, rng, split)
+    if scenario in ("random", "stopgo"):
+        planner = RandomPlanner(params, rng, split, stops=scenario == "stopgo")
         return fly(params, start, planner, end_s), {}
     maker = SegmentMaker(params, rng, split)
     if scenario == "level":

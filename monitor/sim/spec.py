@@ -50,7 +50,7 @@ from ..errors import ConfigError
 from ..messages import FLIGHT_STATES
 
 VEHICLE_TYPES = ("multicopter", "fixed_wing")
-SCENARIOS = ("random", "breach", "nearmiss", "return", "level", "waypoints")
+SCENARIOS = ("random", "breach", "nearmiss", "return", "level", "waypoints", "stopgo")
 PARAM_SETS = ("train", "test")
 
 #: Zone used by the geofence scenarios when ``SimSpec.zone`` is None (E, N, radius) m.
