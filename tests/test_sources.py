@@ -6,9 +6,12 @@ DataFlash logs written by hand (the format DFReader_text reads).
 
 from __future__ import annotations
 
+import io
 import math
+import os
 import random
 import struct
+import threading
 
 import numpy as np
 import pytest
@@ -18,7 +21,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from monitor.errors import LogFormatError
 from monitor.sources import open_log
-from monitor.sources.dataflash import DataFlashSource, gps_to_unix
+from monitor.sources.dataflash import DataFlashSource, gps_to_unix, quiet_output
 from monitor.sources.tidy import sort_and_dedupe
 from monitor.sources.timebase import TimeBase, align, assign_pieces, piece_offsets
 from monitor.sources.tlog import TlogSource
@@ -663,3 +666,20 @@ def test_dataflash_pos_while_the_gps_has_no_fix_is_unhealthy(tmp_path):
     samples = list(DataFlashSource().read(str(path), report))
     assert report["unhealthy_fix"] == 10 and len(samples) == 30
     assert samples[0].vn_m_s == pytest.approx(10.0)  # velocity from the GPS
+
+
+def test_quiet_output_from_two_threads_keeps_each_readers_chatter():
+    sinks = [io.StringIO(), io.StringIO()]
+
+    def chatter(i: int) -> None:
+        with quiet_output(sinks[i]):
+            for _ in range(50):
+                os.write(1, f"reader {i}\n".encode())  # as DFReader's C indexer does
+
+    threads = [threading.Thread(target=chatter, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for i, sink in enumerate(sinks):
+        assert sink.getvalue() == f"reader {i}\n" * 50

@@ -33,6 +33,7 @@ import os
 import re
 import sys
 import tempfile
+import threading
 from typing import Any, Iterator
 
 import numpy as np
@@ -82,7 +83,16 @@ def gps_to_unix(week: np.ndarray, ms: np.ndarray) -> np.ndarray:
 def quiet_output(sink: io.StringIO):
     """Collect what DFReader prints — from Python and from its C indexer, which writes to
     the process's file descriptors 1 and 2 directly — into ``sink`` instead of the
-    terminal. For the replay CLI; nothing else may print meanwhile."""
+    terminal. For the replay CLI: another thread's output meanwhile lands in ``sink`` too,
+    and two readers at once take turns (``_QUIET_LOCK``) rather than tangle the descriptors."""
+    with _QUIET_LOCK:
+        yield from _quiet_output(sink)
+
+
+_QUIET_LOCK = threading.Lock()
+
+
+def _quiet_output(sink: io.StringIO):
     sys.stdout.flush()
     sys.stderr.flush()
     saved = [os.dup(1), os.dup(2)]
