@@ -127,7 +127,8 @@ def sim_flights(n_flights: int, seed: int, param_ranges: str, vehicles: int = 2,
                        vehicle_types=("multicopter", "fixed_wing") if i % 2 == 0 else ("fixed_wing", "multicopter"),
                        param_ranges=param_ranges, zero_velocity=(i % 3 == 2),
                        sysid_base=1 + (i % 50),
-                       scenario="stopgo" if stopgo_every and i % stopgo_every == stopgo_every - 1 else scenario)
+                       scenario=("stopgo" if stopgo_every and i % stopgo_every == stopgo_every - 1
+                                 else scenario))
         yield spec, simulate(spec)
 
 

@@ -606,8 +606,8 @@ def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_veloci
     of a speed-weighted line through the course angles of the window's velocities
     (unbiased for a steady turn, unlike the curvature of a position quadratic); its
     rate ``omega_dot`` from the curvature of a quadratic through them (``with_rates``;
-    otherwise 0, which saves a fit). ``a_long``: the slope of a line through the speeds. ``omega_now``, ``omega_dot_now``: ``body_turn_rate``, else
-    ``omega_recent`` and 0.
+    otherwise 0, which saves a fit). ``a_long``: the slope of a line through the speeds.
+    ``omega_now``, ``omega_dot_now``: ``body_turn_rate``, else ``omega_recent`` and 0.
     """
     rows = track.tail(window_s)
     n = len(rows)

@@ -227,7 +227,6 @@ def test_kinematics_without_reported_velocity_fit_the_arc():
 def _with_body_rates(track: Track, yaw_rate: float, roll: float = 0.0, roll_rate: float = math.nan) -> Track:
     """The same track with the given roll, no pitch, and gyro rates for a (clockwise) yaw
     rate and a roll rate (none: NaN, no roll gyro)."""
-
     out = Track(600)
     for row in track.tail(1e9):
         row = row.copy()

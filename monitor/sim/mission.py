@@ -81,7 +81,8 @@ class SegmentMaker:
         r, tau = self.rng, self.p.tau_speed_s
         a_max = self.p.lat_accel_max_m_s2 * r.uniform(0.5, 0.9)
         slow = 0.0 if stop else max(1.0, speed * r.uniform(0.15, 0.6))
-        brake = self.level((speed - slow) / a_max + 2.0 * tau + r.uniform(2.0, 6.0 if stop else 2.0), slow, a_max)
+        hold = r.uniform(2.0, 6.0 if stop else 2.0)
+        brake = self.level((speed - slow) / a_max + 2.0 * tau + hold, slow, a_max)
         away = self.level((speed - slow) / a_max + r.uniform(3.0, 10.0), speed, a_max)
         return [brake, away] if stop else [brake, self.turn(slow), away]
 
