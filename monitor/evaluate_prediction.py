@@ -110,8 +110,12 @@ class StepContext:
     flight: int
 
 
+#: Link rates the test flights cycle through (and, with 1 Hz, the training flights).
+EVAL_RATES_HZ = (10.0, 5.0, 2.0, 4.0)
+
+
 def sim_flights(n_flights: int, seed: int, param_ranges: str, vehicles: int = 2,
-                duration_s: float = 240.0, rates_hz: Iterable[float] = (10.0, 5.0, 2.0, 4.0),
+                duration_s: float = 240.0, rates_hz: Iterable[float] = EVAL_RATES_HZ,
                 scenario: str = "random", stopgo_every: int = 0) -> Iterator[tuple[Any, list]]:
     """Varied simulator flights: both vehicle types, several link rates, all sensor
     errors on (noise, bias, glitches, dropouts, wind); a third of them without reported
@@ -709,6 +713,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="simulated flights: random (scripted segments, default), stopgo (random, with "
                         "multicopters braking and stopping, as in training) or waypoints (an independent "
                         "guidance-law generator)")
+    p.add_argument("--rates", type=float, nargs="+", default=list(EVAL_RATES_HZ), metavar="HZ",
+                   help="link rates the flights cycle through (default 10 5 2 4)")
     p.add_argument("--stride", type=float, default=0.5, help="seconds between scored predictions")
     p.add_argument("--classifier", help="classifier plugin (default: the config's)")
     p.add_argument("--variants", help="comma-separated subset of: " + ", ".join(VARIANTS))
@@ -741,10 +747,12 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--variants: unknown {unknown[0]!r} (choices: {', '.join(VARIANTS)})")
     if args.flights < 1 or args.vehicles < 1 or args.duration < 30 or args.stride <= 0:
         raise ConfigError("--flights and --vehicles must be >= 1, --duration >= 30 s, --stride > 0")
+    if not all(0.5 <= r <= 50.0 for r in args.rates):
+        raise ConfigError(f"--rates: each rate must be 0.5..50 Hz, got {args.rates}")
     if not 0.5 <= args.probability < 1:
         raise ConfigError("--probability must be in [0.5, 1)")
     flights = sim_flights(args.flights, args.seed, args.param_ranges, args.vehicles, args.duration,
-                          scenario=args.scenario)
+                          rates_hz=args.rates, scenario=args.scenario)
     rec = collect(flights, variants, args.stride, args.classifier, args.probability, args.calibration,
                   progress=True)
     arr = rec.arrays()
@@ -753,7 +761,7 @@ def run(args: argparse.Namespace) -> int:
     summary["probability"] = args.probability
     summary["flights"] = {"n": args.flights, "seed": args.seed, "param_ranges": args.param_ranges,
                           "vehicles": args.vehicles, "duration_s": args.duration,
-                          "scenario": args.scenario}
+                          "scenario": args.scenario, "rates_hz": list(args.rates)}
     print(format_table(summary))
     out.mkdir(parents=True, exist_ok=True)
     (out / "prediction_eval.json").write_text(json.dumps(summary, indent=1, default=float))

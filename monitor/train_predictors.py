@@ -10,7 +10,9 @@ variant, per recognised state, horizon and link-rate bucket).
 Three disjoint sets of flights, all from the ``train`` ranges, seeds ``--seed + k``; every
 ``--stopgo-every``-th fitting and calibration flight (default: every second) flies the
 ``stopgo`` mission, whose multicopters brake into corners and stop as they do between
-waypoints (the independent ``waypoints`` generator showed the plain missions never do):
+waypoints (the independent ``waypoints`` generator showed the plain missions never do),
+and the flights cycle through the link rates ``--rates`` (the test flights' 10, 5, 2 and
+4 Hz, and 1 Hz, the rate of many ground-station logs):
 
 1. ``--flights`` fitting flights: each vehicle's cleaned track and recognised state are
    logged once; the BP networks learn one-step kinematic changes (inputs from the track,
@@ -23,8 +25,8 @@ waypoints (the independent ``waypoints`` generator showed the plain missions nev
 3. test flights (``uavmon evaluate prediction``, ``param_ranges="test"``, other seeds) are
    never touched here.
 
-The shipped files are the output of ``uavmon train predictors`` with its defaults (16
-fitting + 12 calibration flights of 2 vehicles x 300 s, seed 100; about 6 minutes here,
+The shipped files are the output of ``uavmon train predictors`` with its defaults (20
+fitting + 15 calibration flights of 2 vehicles x 300 s, seed 100; about 7 minutes here,
 deterministic); the command and seed are recorded in the JSON headers.
 """
 
@@ -503,12 +505,19 @@ def _collect_uncalibrated(flights, variants, stride_s, classifier, probability, 
 
 
 # ------------------------------------------------------------------------------- CLI
+#: Link rates the fitting and calibration flights cycle through: the test flights' and 1 Hz,
+#: the rate of many ground-station logs (its own row of the conformal tables).
+TRAIN_RATES_HZ = (10.0, 5.0, 2.0, 4.0, 1.0)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=100, help="first flight seed (default 100)")
-    p.add_argument("--flights", type=int, default=16, help="fitting flights (default 16)")
-    p.add_argument("--calibration-flights", type=int, default=12, help="held-out calibration flights (default 12)")
+    p.add_argument("--flights", type=int, default=20, help="fitting flights (default 20)")
+    p.add_argument("--calibration-flights", type=int, default=15, help="held-out calibration flights (default 15)")
     p.add_argument("--vehicles", type=int, default=2, help="vehicles per flight (default 2)")
     p.add_argument("--duration", type=float, default=300.0, help="seconds per flight (default 300)")
+    p.add_argument("--rates", type=float, nargs="+", default=list(TRAIN_RATES_HZ), metavar="HZ",
+                   help="link rates the fitting and calibration flights cycle through (default 10 5 2 4 1)")
     p.add_argument("--stopgo-every", type=int, default=2, metavar="K",
                    help="every K-th fitting and calibration flight flies the stopgo scenario "
                         "(multicopters braking into corners and stopping; 0: none; default 2)")
@@ -523,16 +532,17 @@ def run(args: argparse.Namespace) -> int:
     from plugins import bpnet, state_aware as sa
 
     if (args.flights < 2 or args.calibration_flights < 1 or args.vehicles < 1 or args.duration < 60
-            or args.stopgo_every < 0):
+            or args.stopgo_every < 0 or not all(0.5 <= r <= 50.0 for r in args.rates)):
         raise ConfigError("--flights >= 2, --calibration-flights >= 1, --vehicles >= 1, --duration >= 60 s, "
-                          "--stopgo-every >= 0")
+                          "--stopgo-every >= 0, --rates 0.5..50 Hz")
     out = Path(args.out) if args.out else MODELS_DIR
     out.mkdir(parents=True, exist_ok=True)
     command = "uavmon train predictors " + " ".join(sys.argv[3:])
     t0 = time.time()
     print(f"fitting flights: {args.flights} x {args.vehicles} vehicles, seeds {args.seed}..", flush=True)
     logs = log_flights(ev.sim_flights(args.flights, args.seed, "train", args.vehicles, args.duration,
-                                      stopgo_every=args.stopgo_every), args.classifier, progress=True)
+                                      rates_hz=args.rates, stopgo_every=args.stopgo_every),
+                       args.classifier, progress=True)
 
     # BP networks: one per true state and one for all states (Table IV: 7-8-4, ReLU, lr 0.001).
     x, y, tstate, _rstate = bp_dataset(logs)
@@ -578,6 +588,7 @@ def run(args: argparse.Namespace) -> int:
     header = {"format": bpnet.PREDICTORS_FORMAT, "version": bpnet.PREDICTORS_VERSION,
               "command": command, "seed": args.seed, "flights": args.flights, "vehicles": args.vehicles,
               "duration_s": args.duration, "param_ranges": "train", "stopgo_every": args.stopgo_every,
+              "rates_hz": list(args.rates),
               "bp_inputs": list(bpnet.INPUT_NAMES), "bp_outputs": list(bpnet.OUTPUT_NAMES),
               "bp_step_s": BP_STEP_S, "bp_horizons_s": list(sa.WEIGHT_HORIZONS_S),
               "bp_hidden": bpnet.N_HIDDEN, "bp_learning_rate": 0.001, "bp_activation": "relu",
@@ -595,12 +606,13 @@ def run(args: argparse.Namespace) -> int:
         seed_cal = args.seed + args.flights
         print(f"calibration flights: {args.calibration_flights}, seeds {seed_cal}..", flush=True)
         flights = ev.sim_flights(args.calibration_flights, seed_cal, "train", args.vehicles, args.duration,
-                                 stopgo_every=args.stopgo_every)
+                                 rates_hz=args.rates, stopgo_every=args.stopgo_every)
         tables, _rec = calibrate(flights, tuple(ev.VARIANTS), args.classifier, progress=True,
                                   model_path=str(out / "predictors.npz"))
         save_calibration(out / "pred_envelope.npz", tables,
                          {"command": command, "seed": seed_cal, "flights": args.calibration_flights,
                           "param_ranges": "train", "stopgo_every": args.stopgo_every,
+                          "rates_hz": list(args.rates),
                           "score": "|true - centre| / sigma_m"})
         print(f"wrote {out / 'pred_envelope.npz'}", flush=True)
     print(f"done in {time.time() - t0:.0f} s")

@@ -595,6 +595,10 @@ def weighted_polyfit(x: np.ndarray, y: np.ndarray, w: np.ndarray, degree: int) -
     return np.linalg.solve(aw.T @ a + 1e-12 * np.eye(degree + 1), aw.T @ y)
 
 
+#: Fewest rows the kinematics fits use: ``window_s`` stretches to hold them on a slow link.
+MIN_FIT_ROWS = 6
+
+
 def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_velocity: bool = True,
                         turn_window_s: float = 60.0, max_turn_rate_deg_s: float = 40.0,
                         with_rates: bool = True) -> Kinematics:
@@ -610,6 +614,8 @@ def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_veloci
     ``omega_now``, ``omega_dot_now``: ``body_turn_rate``, else ``omega_recent`` and 0.
     """
     rows = track.tail(window_s)
+    if len(rows) < MIN_FIT_ROWS:  # a slow link (1 Hz): the window stretches to enough rows
+        rows = track.data[-MIN_FIT_ROWS:]
     n = len(rows)
     dt = float(rows[-1, 0] - rows[0, 0]) / (n - 1) if n >= 2 else 0.1  # the mean grid step
     if n < 5:

@@ -320,6 +320,23 @@ def test_a_braking_track_gets_a_braking_candidate():
     np.testing.assert_allclose(horiz[H_MODELS.index("cv_accel"), -1], [stop_e, 0.0], atol=0.3)
 
 
+def test_a_1_hz_track_stretches_the_window_and_keeps_the_reported_velocity():
+    from plugins.kalman import MIN_FIT_ROWS
+
+    t = np.arange(0.0, 20.01, 1.0)
+    rows = np.zeros((len(t), len(COL)))
+    rows[:, COL["t_s"]], rows[:, COL["e_m"]], rows[:, COL["u_m"]] = t, 10.0 * t, 50.0
+    rows[:, COL["ve_m_s"]] = 10.0
+    rows[-1, COL["ve_m_s"]] = 10.3  # reported, within what the positions allow
+    track = Track(64)
+    for r in rows:
+        track.append(r)
+    assert len(track.tail(2.0)) < MIN_FIT_ROWS
+    k = estimate_kinematics(track, 2.0, with_rates=False)
+    assert k.v[0] == pytest.approx(10.3)  # the reported velocity, not a 3-point fit's
+    assert k.speed_h == pytest.approx(10.3)
+
+
 def test_fit_circle_recovers_centre_and_radius():
     a = np.linspace(0, 4, 50)
     pts = np.stack([3 + 20 * np.cos(a), -7 + 20 * np.sin(a)], axis=1)
