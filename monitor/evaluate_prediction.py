@@ -747,8 +747,6 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--variants: unknown {unknown[0]!r} (choices: {', '.join(VARIANTS)})")
     if args.flights < 1 or args.vehicles < 1 or args.duration < 30 or args.stride <= 0:
         raise ConfigError("--flights and --vehicles must be >= 1, --duration >= 30 s, --stride > 0")
-    if not all(0.5 <= r <= 50.0 for r in args.rates):
-        raise ConfigError(f"--rates: each rate must be 0.5..50 Hz, got {args.rates}")
     if not 0.5 <= args.probability < 1:
         raise ConfigError("--probability must be in [0.5, 1)")
     flights = sim_flights(args.flights, args.seed, args.param_ranges, args.vehicles, args.duration,

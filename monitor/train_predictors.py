@@ -532,9 +532,9 @@ def run(args: argparse.Namespace) -> int:
     from plugins import bpnet, state_aware as sa
 
     if (args.flights < 2 or args.calibration_flights < 1 or args.vehicles < 1 or args.duration < 60
-            or args.stopgo_every < 0 or not all(0.5 <= r <= 50.0 for r in args.rates)):
+            or args.stopgo_every < 0):
         raise ConfigError("--flights >= 2, --calibration-flights >= 1, --vehicles >= 1, --duration >= 60 s, "
-                          "--stopgo-every >= 0, --rates 0.5..50 Hz")
+                          "--stopgo-every >= 0")
     out = Path(args.out) if args.out else MODELS_DIR
     out.mkdir(parents=True, exist_ok=True)
     command = "uavmon train predictors " + " ".join(sys.argv[3:])

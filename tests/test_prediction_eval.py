@@ -93,6 +93,8 @@ def test_cli_rejects_bad_options():
         ev.run(p.parse_args(["--variants", "nope"]))
     with pytest.raises(ConfigError):
         ev.run(p.parse_args(["--truth", "x.tlog"]))
+    with pytest.raises(ConfigError, match="rate"):  # refused by the simulator's spec, at once
+        ev.run(p.parse_args(["--rates", "0.1", "--flights", "1", "--no-plots", "--out", "/nonexistent"]))
     with pytest.raises(InputError):  # --db alone scores against the log itself: it must exist
         ev.run(p.parse_args(["--db", "no-such.db"]))
 
