@@ -138,6 +138,10 @@ def unwrap(p: np.ndarray) -> np.ndarray:
     return out
 
 
+#: Largest turn rate (°/s) the course fits report.
+MAX_TURN_RATE_DEG_S = 40.0
+
+
 def arcs(v_h: np.ndarray, omegas: np.ndarray, taus: np.ndarray) -> np.ndarray:
     """(K, H, 2) E–N displacements after ``taus`` of horizontal velocity ``v_h`` turning at
     each of the rates ω_k (ω = 0: straight on)."""
@@ -164,7 +168,8 @@ def _arc_columns(tau: np.ndarray, w: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def arc_fit(tc: np.ndarray, pos_h: np.ndarray, omega: float, iterations: int = 3,
-            max_turn_rate: float = math.radians(40.0)) -> tuple[np.ndarray, np.ndarray, float, float]:
+            max_turn_rate: float = math.radians(MAX_TURN_RATE_DEG_S),
+            ) -> tuple[np.ndarray, np.ndarray, float, float]:
     """Least-squares constant-turn arc through (N, 2) E–N positions at times ``tc`` (≤ 0,
     newest last): ``p(τ) = p₀ + ∫₀^τ R(ωu) du · v₀``, solved for the newest position p₀,
     velocity v₀ and turn rate ω by Gauss–Newton from ``omega``. Returns (p₀, v₀, ω, RMS).
@@ -600,7 +605,7 @@ MIN_FIT_ROWS = 6
 
 
 def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_velocity: bool = True,
-                        turn_window_s: float = 60.0, max_turn_rate_deg_s: float = 40.0,
+                        turn_window_s: float = 60.0, max_turn_rate_deg_s: float = MAX_TURN_RATE_DEG_S,
                         with_rates: bool = True) -> Kinematics:
     """Position, velocity, course, turn rate and their rates over the last ``window_s``.
 
@@ -774,7 +779,7 @@ class CoordinatedTurnPredictor:
     name = "coordinated_turn"
 
     def __init__(self, window_s: float = 3.0, min_speed_m_s: float = 1.0,
-                 max_turn_rate_deg_s: float = 40.0, use_reported_velocity: bool = True):
+                 max_turn_rate_deg_s: float = MAX_TURN_RATE_DEG_S, use_reported_velocity: bool = True):
         self.window_s = window_s
         self.min_speed_m_s = min_speed_m_s
         self.max_turn_rate = math.radians(max_turn_rate_deg_s)

@@ -61,7 +61,7 @@ from monitor.messages import FLIGHT_STATES
 from monitor.protocols import PredictedPath
 from monitor.track import Track
 from plugins.bpnet import DEFAULT_MODEL_PATH, load_predictor_models
-from plugins.kalman import Kinematics, arcs, estimate_kinematics, track_velocities
+from plugins.kalman import MAX_TURN_RATE_DEG_S, Kinematics, arcs, estimate_kinematics, track_velocities
 
 H_MODELS = ("cv", "ct", "ct_fade", "orbit", "ct_rest", "orbit_rest", "ct_recent", "ct_now", "ct_now_fade",
             "ct_recent_fade", "ct_trend", "cv_accel")
@@ -272,8 +272,9 @@ def effective_omega(k: Kinematics) -> float:
 
 def trend_omega(k: Kinematics) -> float:
     """The turn rate the vehicle is heading for: the turn rate of now plus its rate of change
-    (from the roll rate) over ``TREND_TAU_S``, within the course fits' limit of 40°/s."""
-    w_max = math.radians(40.0)
+    (from the roll rate) over ``TREND_TAU_S``, within the course fits' limit
+    (``MAX_TURN_RATE_DEG_S``)."""
+    w_max = math.radians(MAX_TURN_RATE_DEG_S)
     return float(np.clip(k.omega_now + TREND_TAU_S * k.omega_dot_now, -w_max, w_max))
 
 
