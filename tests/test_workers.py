@@ -76,7 +76,8 @@ def test_two_workers_share_one_router_as_one_fleet(tmp_path):
         assert tokens.wait(lambda t: t.alive() == set(token.values()), 15), (tokens.events, token)
         everyone = {1, 2, 11, 12}
         assert telemetry.wait(lambda i: _vehicles(i, "/telemetry") == everyone, 20), _vehicles(telemetry, "")
-        assert _vehicles(telemetry, "/prediction") == everyone
+        # A prediction needs a filled window, so it may trail a vehicle's first telemetry.
+        assert telemetry.wait(lambda i: _vehicles(i, "/prediction") == everyone, 20), _vehicles(telemetry, "/prediction")
         # Any worker's vehicles answer ``latest`` through the one router.
         latest = {json.loads(bytes(r.ok.payload.to_bytes()))["vehicle_id"]
                   for r in session.get("uavmon/vehicle/*/latest", timeout=5.0) if r.ok}
