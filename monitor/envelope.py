@@ -34,6 +34,8 @@ Whatever the table says, no radius is smaller than the p-quantile of a consumer 
 position error (``GNSS_SIGMA_M``; 4.0 m at 95 %): the receiver's own bias is invisible in
 the telemetry, varies from vehicle to vehicle and day to day, and dominates the error of
 the first second or two, so a table learnt on some receivers must not be trusted below it.
+Positions that are not a GNSS receiver's (a motion-capture track) set their own floor
+(``gnss_sigma_m``, from the log source's ``position_sigma_m``).
 
 ``sigma_m`` is read as a radial RMS spread in metres, ``sqrt(E|error|²)`` (the combination
 of formula (17)). Unknown predictor or no table: ``Envelope.calibrated`` is False and ``q_p``

@@ -623,13 +623,16 @@ def format_db(result: dict[str, Any]) -> str:
 
 #: A log position is interpolated only between samples at most this far apart.
 SELF_MAX_GAP_S = 2.0
+#: Without a reported velocity, constant velocity uses the positions' displacement over this.
+SELF_CV_BACK_S = 0.5
 
 
 def evaluate_db_self(db: str) -> dict[str, Any]:
     """Score a replayed log with no known truth: each stored prediction against the
     position the log itself reports at ``t + horizon`` (interpolated between samples at
     most ``SELF_MAX_GAP_S`` apart), beside constant velocity from the reported velocity at
-    ``t`` (the cleaned telemetry row of the same update)."""
+    ``t`` (the cleaned telemetry row of the same update), or where none is reported (motion
+    capture, some autopilots) from the displacement over the last ``SELF_CV_BACK_S``."""
     from .geo import LocalFrame
     from .store import HistoryStore
 
@@ -657,19 +660,27 @@ def evaluate_db_self(db: str) -> dict[str, Any]:
             same = np.abs(t[k] - p["t"]) < 1e-6
             v = np.stack([tel["ve_m_s"][k], tel["vn_m_s"][k], -tel["vd_m_s"][k]], axis=1)
             start = np.stack([te[k], tn[k], tu[k]], axis=1)
+            reported = np.all(np.isfinite(v), axis=1)
+            back = t[k] - SELF_CV_BACK_S
+            b = np.clip(np.searchsorted(t, back), 1, len(t) - 1)
+            from_positions = ~reported & (back >= t[0]) & (t[k] - t[b - 1] <= SELF_MAX_GAP_S)
+            then = np.stack([np.interp(back, t, a) for a in (te, tn, tu)], axis=1)
+            v = np.where(reported[:, None], v, (start - then) / SELF_CV_BACK_S)
             cv = start + v * p["horizon_s"][:, None]
             cv_dist = np.linalg.norm(cv - true, axis=1)
-            cv_ok = ok & same & np.all(np.isfinite(v), axis=1)
+            cv_ok = ok & same & (reported | from_positions)
             out["flights"].append({"flight_id": fl["id"], "vehicle_id": fl["vehicle_id"],
                                    "source": fl.get("source"), "scored": int(ok.sum())})
             for m in np.unique(p["model"]):
                 sel = p["model"] == m
-                acc = per_model.setdefault(str(m), {"h": [], "d": [], "r": [], "cv": [], "ok": [], "cv_ok": []})
+                acc = per_model.setdefault(str(m), {"h": [], "d": [], "r": [], "cv": [], "ok": [], "cv_ok": [],
+                                                    "cv_pos": []})
                 for key, arr in (("h", p["horizon_s"]), ("d", dist), ("r", p["radius_m"]), ("cv", cv_dist),
-                                 ("ok", ok), ("cv_ok", cv_ok)):
+                                 ("ok", ok), ("cv_ok", cv_ok), ("cv_pos", cv_ok & ~reported)):
                     acc[key].append(arr[sel])
     for m, acc in per_model.items():
-        h, d, r, cvd, ok, cv_ok = (np.concatenate(acc[k]) for k in ("h", "d", "r", "cv", "ok", "cv_ok"))
+        h, d, r, cvd, ok, cv_ok, cv_pos = (np.concatenate(acc[k])
+                                           for k in ("h", "d", "r", "cv", "ok", "cv_ok", "cv_pos"))
         rows = {}
         for hv in np.unique(h):
             sel = (h == hv) & ok
@@ -678,7 +689,7 @@ def evaluate_db_self(db: str) -> dict[str, Any]:
                 continue
             row = {"n": int(sel.sum()), "median_m": float(np.median(d[sel])),
                    "mean_m": float(np.mean(d[sel])), "coverage": float(np.mean(d[sel] <= r[sel])),
-                   "n_cv": int(both.sum())}
+                   "n_cv": int(both.sum()), "n_cv_from_positions": int((sel & cv_pos).sum())}
             if both.any():
                 row["cv_median_m"] = float(np.median(cvd[both]))
                 row["median_vs_cv"] = float(np.median(d[both]) / max(np.median(cvd[both]), 1e-9))
@@ -691,14 +702,17 @@ def evaluate_db_self(db: str) -> dict[str, Any]:
 
 def format_db_self(result: dict[str, Any]) -> str:
     lines = ["scored against the log's own later positions (no truth); constant velocity from the "
-             "reported velocity beside:"]
+             f"reported velocity beside (from the last {SELF_CV_BACK_S:g} s of positions where none is "
+             "reported: 'CV from pos.'):"]
     for m, rows in result["models"].items():
         lines.append(f"model {m}:")
-        lines.append(f"  {'horizon':>8}{'n':>7}{'median m':>10}{'CV median':>11}{'ratio':>7}{'coverage':>10}")
+        lines.append(f"  {'horizon':>8}{'n':>7}{'median m':>10}{'CV median':>11}{'ratio':>7}{'coverage':>10}"
+                     f"{'CV from pos.':>14}")
         for h, row in rows.items():
             lines.append(f"  {h:>8}{row['n']:>7}{row['median_m']:10.2f}"
                          f"{row.get('cv_median_m', float('nan')):11.2f}"
-                         f"{row.get('median_vs_cv', float('nan')):7.2f}{row['coverage']:10.3f}")
+                         f"{row.get('median_vs_cv', float('nan')):7.2f}{row['coverage']:10.3f}"
+                         f"{row['n_cv_from_positions']:>14}")
     return "\n".join(lines)
 
 

@@ -55,7 +55,10 @@ class StepResult:
 class VehiclePipeline:
     """All per-vehicle state of the numeric core. ``process`` one sample at a time."""
 
-    def __init__(self, vehicle_id: int, cfg: Config, fences: list | None = None):
+    def __init__(self, vehicle_id: int, cfg: Config, fences: list | None = None,
+                 position_sigma_m: float | None = None):
+        """``position_sigma_m``: the hidden error of the positions when they are not a GNSS
+        receiver's (the envelope's floor, see ``monitor.envelope``)."""
         p = cfg.pipeline
         self.vehicle_id = vehicle_id
         self.cfg = cfg
@@ -65,7 +68,8 @@ class VehiclePipeline:
         self.classifier = registry.create("uavmon.classifiers", p.classifier, p.options.get(p.classifier))
         self.predictor = registry.create("uavmon.predictors", p.predictor, p.options.get(p.predictor))
         self.model_name = getattr(self.predictor, "name", p.predictor)
-        self.envelope = Envelope.load(self.model_name, p.probability)
+        floor = {} if position_sigma_m is None else {"gnss_sigma_m": float(position_sigma_m)}
+        self.envelope = Envelope.load(self.model_name, p.probability, **floor)
         self.horizons_s = np.asarray(p.horizons_s, dtype=float)
         self.fences = list(fences or [])
         self._geofence = None

@@ -91,5 +91,8 @@ class LogSource(Protocol):
         """Telemetry samples of a log, vehicle time placed on UNIX time, in time order.
 
         Counts what it skipped, by reason, into ``report``; raises ``LogFormatError``
-        after yielding what was readable before any damage.
+        after yielding what was readable before any damage. A source may set
+        ``position_sigma_m`` (by its first sample): the radial RMS error of its positions
+        that the positions themselves cannot show, when it is not a GNSS receiver's
+        (``monitor.envelope.GNSS_SIGMA_M``); a motion-capture track sets 0.
         """

@@ -1,6 +1,6 @@
 """``uavmon replay``: the live pipeline over recorded logs, as fast as the CPU allows.
 
-In: ``.tlog``, ``.ulg`` or DataFlash ``.bin``/``.log`` files (the source is chosen by
+In: ``.tlog``, ``.ulg``, DataFlash ``.bin``/``.log`` or CSV track files (the source is chosen by
 content, ``monitor.sources.open_log``). Out: the same history tables as ``uavmon run``,
 one flight per (log, vehicle). Deterministic for the same input and config: samples are
 processed in log time order, each vehicle by its own ``VehiclePipeline``.
@@ -26,7 +26,7 @@ log = logging.getLogger("uavmon.replay")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("logs", nargs="+", metavar="LOG", help=".tlog, .ulg or DataFlash .bin/.log")
+    p.add_argument("logs", nargs="+", metavar="LOG", help=".tlog, .ulg, DataFlash .bin/.log or a CSV track")
     p.add_argument("--db", required=True, metavar="FILE", help="history database to fill")
     p.add_argument("--geofence", metavar="FILE", action="append", help="GeoJSON or QGC .plan")
     p.add_argument("--config", metavar="FILE", help="service config (TOML): pipeline and fences")
@@ -51,7 +51,8 @@ def replay_file(path: str, store: HistoryStore, cfg: config_mod.Config, fences: 
             vid = sample.vehicle_id
             pipe = pipelines.get(vid)
             if pipe is None:
-                pipe = pipelines[vid] = VehiclePipeline(vid, cfg, fences + per_vehicle.get(vid, []))
+                pipe = pipelines[vid] = VehiclePipeline(vid, cfg, fences + per_vehicle.get(vid, []),
+                                                        getattr(source, "position_sigma_m", None))
                 flights[vid] = store.open_flight(vid, f"replay:{source_name}:{Path(path).name}", sample.t_s)
             last_t[vid] = sample.t_s
             result = pipe.process(sample)

@@ -19,7 +19,9 @@ from .conftest import SHARED_DATA
 _DIR = Path(tempfile.mkdtemp(prefix="uavmon-fuzz-"))
 _TLOG = _DIR / "seed.tlog"
 write_tlog(str(_TLOG), SimSpec(vehicles=2, seed=13, duration_s=8.0, rate_hz=5.0))
-SEEDS = {"tlog": _TLOG.read_bytes()}
+SEEDS = {"tlog": _TLOG.read_bytes(),
+         "csv": ("sysid,time_s,x,y,z,vx,vy,vz\n" + "".join(
+             f"{1 + k % 2},{0.1 * k:.1f},{k * 0.3:.2f},{k * 0.1:.2f},1.5,3,1,0\n" for k in range(80))).encode()}
 for name in ("px4_sitl_events.ulg", "ardupilot_sitl_plane.bin"):
     if (SHARED_DATA / name).is_file():
         SEEDS[name] = (SHARED_DATA / name).read_bytes()

@@ -12,8 +12,9 @@ import signal
 import threading
 
 from ..errors import ConfigError
-from .fleet import send_udp, write_tlog_stats
+from .fleet import send_udp, simulate_vehicle, write_tlog_stats
 from .spec import SCENARIOS, VEHICLE_TYPES, SensorSpec, SimSpec, validate
+from .truth import write_track_csv
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -31,6 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="1 real time, >1 faster, 0 as fast as possible")
     parser.add_argument("--tlog", metavar="FILE",
                         help="write a tlog and FILE.truth.csv instead of sending UDP")
+    parser.add_argument("--track-csv", metavar="FILE",
+                        help="write the true paths as a motion-capture CSV track (x, y, z east/north/up "
+                             "m, 2 mm noise, no velocity) instead of sending UDP")
     parser.add_argument("--scenario", default="random", help=f"{' | '.join(SCENARIOS)}")
     parser.add_argument("--zone", metavar="E,N,R",
                         help="exclusion zone for the scenarios: centre east, north, radius m")
@@ -114,6 +118,11 @@ def spec_from_args(args: argparse.Namespace) -> SimSpec:
 
 def run(args: argparse.Namespace) -> int:
     spec = spec_from_args(args)
+    if args.track_csv:
+        rows = write_track_csv(args.track_csv, [simulate_vehicle(spec, k).truth for k in range(spec.vehicles)],
+                               seed=spec.seed)
+        print(f"sim: wrote {rows} rows of {spec.vehicles} vehicle(s)' true paths to {args.track_csv}")
+        return 0
     if args.tlog:
         truths, stats = write_tlog_stats(args.tlog, spec)
         rows = sum(len(t) for t in truths)

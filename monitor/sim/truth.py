@@ -106,6 +106,23 @@ def write_truth_csv(path: str, truths: list[TruthTrack]) -> None:
             f.writelines(",".join(row) + "\n" for row in zip(*cols))
 
 
+def write_track_csv(path: str, truths: list[TruthTrack], noise_m: float = 0.002, seed: int = 0) -> int:
+    """The true paths as a motion-capture track (``sysid, time_s, x, y, z``: seconds from the
+    first row, east/north/up metres about home, white noise of ``noise_m`` per axis), the
+    shape ``monitor.sources.csvtrack`` reads; the number of rows."""
+    rng = np.random.default_rng(seed)
+    t0 = min(float(tr.t_unix_s[0]) for tr in truths if len(tr))
+    rows = []
+    for tr in truths:
+        xyz = np.stack([tr.e_m, tr.n_m, tr.u_m], axis=1) + rng.normal(0.0, noise_m, (len(tr), 3))
+        rows += [(tr.system_id, t - t0, *p) for t, p in zip(tr.t_unix_s.tolist(), xyz.tolist())]
+    rows.sort(key=lambda r: (r[1], r[0]))
+    with open(path, "w", newline="") as f:
+        f.write("sysid,time_s,x,y,z\n")
+        f.writelines("%d,%.4f,%.4f,%.4f,%.4f\n" % r for r in rows)
+    return len(rows)
+
+
 def read_truth(path: str) -> list[TruthTrack]:
     """Read a truth sidecar back (give the ``.truth.csv`` or the ``.tlog`` path)."""
     p = truth_path(path)

@@ -11,6 +11,8 @@ dataflash   ``\\xa3\\x95\\x80`` (a binary FMT), or a    ``monitor.sources.datafl
             text log starting ``FMT,``
 tlog        an 8-byte big-endian UNIX µs time, then  ``monitor.sources.tlog``
             a MAVLink magic 0xFE / 0xFD
+csv         a text header naming a time column and   ``monitor.sources.csvtrack``
+            x, y, z or lat, lon, alt columns
 ==========  =======================================  ==============================
 
 A plugin class may offer ``sniff(head: bytes) -> bool``; third-party sources registered
@@ -27,7 +29,7 @@ from ..errors import LogFormatError
 from ..protocols import LogSource
 
 SNIFF_BYTES = 4096
-BUILTIN_ORDER = ("ulog", "dataflash", "tlog")
+BUILTIN_ORDER = ("ulog", "dataflash", "tlog", "csv")
 
 
 def _factories() -> list[tuple[str, Any]]:
@@ -42,11 +44,13 @@ def _factories() -> list[tuple[str, Any]]:
         except Exception:  # noqa: BLE001 - a broken third-party plugin must not stop replay
             continue
     if not any(name == "tlog" for name, _ in found):  # not installed: the built-ins directly
+        from .csvtrack import CsvTrackSource
         from .dataflash import DataFlashSource
         from .tlog import TlogSource
         from .ulog import ULogSource
 
-        found = [("ulog", ULogSource), ("dataflash", DataFlashSource), ("tlog", TlogSource)]
+        found = [("ulog", ULogSource), ("dataflash", DataFlashSource), ("tlog", TlogSource),
+                 ("csv", CsvTrackSource)]
     return found
 
 
@@ -75,4 +79,5 @@ def open_log(path: str) -> tuple[str, LogSource]:
         test = getattr(factory, "sniff", None)
         if test is not None and test(head):
             return name, factory()
-    raise LogFormatError(f"{path}: not a flight log (neither a tlog, a ULog nor a DataFlash log)")
+    raise LogFormatError(f"{path}: not a flight log (neither a tlog, a ULog, a DataFlash log "
+                         f"nor a CSV track)")

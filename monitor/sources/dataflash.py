@@ -40,12 +40,11 @@ import numpy as np
 
 from ..errors import LogFormatError
 from ..messages import TelemetrySample
-from .fuse import build_messages, count, fuse, latest_before
+from .fuse import FALLBACK_EPOCH_S, build_messages, count, fuse, latest_before
 from .tidy import tidy
 
 BINARY_MAGIC = b"\xa3\x95\x80"
 HEAD_BYTES = (0xA3, 0x95)
-FALLBACK_EPOCH_S = 946_684_800.0  # 2000-01-01T00:00:00Z
 GPS_EPOCH_UNIX_S = 315_964_800.0  # 1980-01-06T00:00:00Z
 MAX_AGE_S = 1.0
 VELOCITY_MAX_AGE_S = 0.5

@@ -18,6 +18,9 @@ from ..convert import TelemetryFuser
 from ..errors import TelemetryRejected
 from ..messages import TelemetrySample
 
+#: Where a log without UNIX time places its clock's zero: 2000-01-01T00:00:00Z.
+FALLBACK_EPOCH_S = 946_684_800.0
+
 def count(report: dict[str, int], reason: str, n: int = 1) -> None:
     if n:
         report[reason] = report.get(reason, 0) + n

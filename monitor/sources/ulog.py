@@ -43,12 +43,11 @@ import numpy as np
 
 from ..errors import LogFormatError
 from ..messages import TelemetrySample
-from .fuse import build_messages, count, fuse, latest_before, quaternion_to_euler
+from .fuse import FALLBACK_EPOCH_S, build_messages, count, fuse, latest_before, quaternion_to_euler
 from .tidy import tidy
 
 MAGIC = b"ULog\x01\x12\x35"
 HEADER_BYTES = 16
-FALLBACK_EPOCH_S = 946_684_800.0  # 2000-01-01T00:00:00Z
 UNIX_LIKE_US = 1e15  # a "boot" timestamp past 2001 is really UNIX time (SITL)
 MAX_AGE_S = 1.0
 VELOCITY_MAX_AGE_S = 0.5
