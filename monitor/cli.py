@@ -38,6 +38,7 @@ COMMANDS: dict[str, tuple[str, str] | dict[str, tuple[str, str]]] = {
         "classifier": ("monitor.bench.classifier", "cost of one state-recognition update"),
         "predictor": ("monitor.bench.predictor", "cost of predicting all horizons for one update"),
         "geofence": ("monitor.bench.geofence", "cost of the fence checks of one update"),
+        "ingest": ("monitor.bench.ingest", "MAVLink ingest alone (MAVSDK) under a simulated fleet"),
         "service": ("monitor.bench.service", "whole service under a simulated fleet (1-200 vehicles)"),
     },
 }

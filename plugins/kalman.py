@@ -602,6 +602,27 @@ def weighted_polyfit(x: np.ndarray, y: np.ndarray, w: np.ndarray, degree: int) -
 
 #: Fewest rows the kinematics fits use: ``window_s`` stretches to hold them on a slow link.
 MIN_FIT_ROWS = 6
+#: Positions whose newest second moves this little from row to row beyond a smooth path
+#: (RMS horizontal second difference, m) are precise (motion capture, RTK): GNSS positions
+#: in the simulator's flights give 0.18 m and more, motion-capture tracks 0.08 m and less.
+PRECISE_SECOND_DIFF_M = 0.12
+#: ... judged on a 10 Hz grid only (ten rows in the newest second): on slower links too
+#: few differences, and smoothed over longer steps, let GNSS noise pass for precise.
+PRECISE_MIN_ROWS = 10
+#: The position-only arc of precise positions spans only the newest this many seconds: it
+#: need not average noise away, and a longer arc lags a change of speed or turn.
+PRECISE_ARC_WINDOW_S = 0.6
+
+
+def precise_positions(rows: np.ndarray, tc: np.ndarray) -> bool:
+    """Whether the track's newest second of positions is precise (``PRECISE_SECOND_DIFF_M``,
+    ``PRECISE_MIN_ROWS``); never across a repaired (interpolated, hence smooth) row."""
+    newest = rows[tc >= -1.0 - 1e-9]
+    pos = newest[:, 1:3]
+    if len(pos) < PRECISE_MIN_ROWS or np.any(newest[:, _REPAIRED] > 0):
+        return False
+    d2 = pos[2:] - 2.0 * pos[1:-1] + pos[:-2]
+    return float(np.sqrt(np.mean(np.sum(d2 * d2, axis=1)))) < PRECISE_SECOND_DIFF_M
 
 
 def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_velocity: bool = True,
@@ -611,7 +632,8 @@ def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_veloci
 
     Position: a robust (glitch rejecting) quadratic fit at the newest row. Velocity: the
     reported one when it agrees with the positions; else position, velocity and turn rate
-    come from ``arc_fit`` through the kept positions. Turn rate: the slope
+    come from ``arc_fit`` through the kept positions (the newest ``PRECISE_ARC_WINDOW_S`` of
+    them when they are ``precise_positions``). Turn rate: the slope
     of a speed-weighted line through the course angles of the window's velocities
     (unbiased for a steady turn, unlike the curvature of a position quadratic); its
     rate ``omega_dot`` from the curvature of a quadratic through them (``with_rates``;
@@ -670,8 +692,13 @@ def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_veloci
         a_long = float(weighted_polyfit(tu, sp_series[use], np.ones(len(tu)), 1)[1])
     if not reported and keep.sum() >= 5 and sp > 1.0:
         # No usable reported velocity: a turning arc through the positions (five parameters
-        # where a quadratic has six, so a steadier end slope; a line's lags in a turn).
-        p0[0:2], v[0:2], omega, _ = arc_fit(tc[keep], rows[keep, 1:3], omega, max_turn_rate=wmax)
+        # where a quadratic has six, so a steadier end slope; a line's lags in a turn), over
+        # the newest PRECISE_ARC_WINDOW_S only when the positions are precise.
+        arc = keep
+        if precise_positions(rows, tc):
+            short = keep & (tc >= -PRECISE_ARC_WINDOW_S - 1e-9)
+            arc = short if short.sum() >= 5 else keep
+        p0[0:2], v[0:2], omega, _ = arc_fit(tc[arc], rows[arc, 1:3], omega, max_turn_rate=wmax)
         sp = float(math.hypot(v[0], v[1]))
         theta = math.atan2(v[1], v[0])
     now = body_turn_rate(rows, tc, omega, sp)

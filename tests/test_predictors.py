@@ -489,3 +489,41 @@ def test_lean_unwrap_is_numpys():
     for _ in range(300):
         p = np.concatenate([rng.uniform(-10.0, 10.0, rng.integers(0, 40)), [math.pi, -math.pi, 0.0]])
         assert np.array_equal(unwrap(p), np.unwrap(p))
+
+
+def _braking_track(noise_m: float, dt: float = 0.1, repaired_at: int | None = None) -> tuple[Track, np.ndarray]:
+    """Positions only, along a line, braking at 2 m/s² from 12 m/s for the last 3 s; the
+    true velocity at the end."""
+    rng = np.random.default_rng(5)
+    t = np.arange(0.0, 20.0 + 1e-9, dt)
+    brake = np.clip(t - 17.0, 0.0, None)
+    along = 12.0 * t - brake ** 2
+    track = Track(600)
+    for i in range(len(t)):
+        row = np.full(len(COLUMNS), np.nan)
+        row[0], row[-1] = T0 + t[i], 0.0
+        row[1:4] = (along[i], 0.0, 40.0)
+        row[1:3] += rng.normal(0.0, noise_m, 2)
+        track.append(row)
+    if repaired_at is not None:
+        track.data[repaired_at, COL["repaired"]] = 1.0
+    return track, np.array([12.0 - 2.0 * 3.0, 0.0])
+
+
+def test_precise_positions_fit_the_newest_arc_only():
+    """Motion-capture positions (mm) fit the position-only arc over the newest 0.6 s, so a
+    braking vehicle's velocity lags less; GNSS-like noise, a slow grid or an interpolated
+    row keep the whole window."""
+    from plugins.kalman import precise_positions
+
+    precise, v_true = _braking_track(0.002)
+    rows = precise.tail(2.0)
+    assert precise_positions(rows, rows[:, 0] - rows[-1, 0])
+    # A constant-speed arc lags a braking by half its span's deceleration: 0.6 against 2 m/s.
+    assert np.linalg.norm(estimate_kinematics(precise, 2.0).v[:2] - v_true) < 0.7
+    for track in (_braking_track(0.3)[0], _braking_track(0.002, dt=0.2)[0],
+                  _braking_track(0.002, repaired_at=-3)[0]):
+        rows = track.tail(2.0)
+        assert not precise_positions(rows, rows[:, 0] - rows[-1, 0])
+    lagging = estimate_kinematics(_braking_track(0.002, repaired_at=-3)[0], 2.0).v[:2]
+    assert np.linalg.norm(lagging - v_true) > 1.5

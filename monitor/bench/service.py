@@ -17,8 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import platform
 import signal
 import socket
 import subprocess
@@ -28,6 +26,8 @@ import threading
 import time
 from collections import defaultdict
 from pathlib import Path
+
+from . import write_rows
 
 DEFAULT_SIZES = (1, 10, 50, 100, 200)
 
@@ -187,9 +187,5 @@ def run(args: argparse.Namespace) -> int:
                   f"p99 {row['latency_p99_ms']:6.1f} ms, drops mavsdk {row['mavsdk_callback_drops']} "
                   f"inbox {row['inbox_drops']} udp {row['udp_buffer_drops']}, cpu {row['cpu_cores']:.2f} cores, "
                   f"rss {row['peak_rss_mb']:.0f} MB", flush=True)
-    machine = {"cpus": os.cpu_count(), "python": platform.python_version(),
-               "platform": platform.platform(), "processor": platform.processor() or platform.machine()}
-    Path(args.out).write_text(json.dumps({"machine": machine, "rate_hz": args.rate,
-                                          "duration_s": args.duration, "rows": rows}, indent=1))
-    print(f"written {args.out}")
+    write_rows(args.out, rows, rate_hz=args.rate, duration_s=args.duration)
     return 0

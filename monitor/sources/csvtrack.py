@@ -2,8 +2,9 @@
 
 In: a text table whose header row (the first of its first ``HEADER_LINES`` lines that names
 a time column and three position columns: a preamble is skipped; a leading ``#`` or ``%`` is
-ignored) says what each column is; comma, semicolon or tab separated. Out: one vehicle's samples (or several, with an id column) in time order, each
-row's position through the same conversion and checks as live telemetry.
+ignored) says what each column is; comma, semicolon or tab separated. Out: one vehicle's
+samples (or several, with an id column) in time order, each row's position through the same
+conversion and checks as live telemetry.
 
 Columns, matched case-insensitively after dropping a unit in brackets (``p_x [m]``) and the
 prefixes ``pos_``, ``p_``, ``position_``, ``position.``, ``pose.position.``, ``field.``,
