@@ -51,8 +51,9 @@ def replay_file(path: str, store: HistoryStore, cfg: config_mod.Config, fences: 
             vid = sample.vehicle_id
             pipe = pipelines.get(vid)
             if pipe is None:
-                pipe = pipelines[vid] = VehiclePipeline(vid, cfg, fences + per_vehicle.get(vid, []),
-                                                        getattr(source, "position_sigma_m", None))
+                sigma = getattr(source, "position_sigma_m", None)
+                sigma = sigma.get(vid) if isinstance(sigma, dict) else sigma
+                pipe = pipelines[vid] = VehiclePipeline(vid, cfg, fences + per_vehicle.get(vid, []), sigma)
                 flights[vid] = store.open_flight(vid, f"replay:{source_name}:{Path(path).name}", sample.t_s)
             last_t[vid] = sample.t_s
             result = pipe.process(sample)

@@ -683,3 +683,65 @@ def test_quiet_output_from_two_threads_keeps_each_readers_chatter():
         t.join()
     for i, sink in enumerate(sinks):
         assert sink.getvalue() == f"reader {i}\n" * 50
+
+
+LOCAL_FIELDS = [("uint64_t", "timestamp"), ("float", "x"), ("float", "y"), ("float", "z"),
+                ("float", "vx"), ("float", "vy"), ("float", "vz"), ("uint8_t", "xy_valid"),
+                ("uint8_t", "z_valid"), ("uint8_t", "v_xy_valid"), ("uint8_t", "v_z_valid"),
+                ("uint8_t", "xy_global"), ("double", "ref_lat"), ("double", "ref_lon"), ("float", "ref_alt")]
+
+
+@pytest.mark.parametrize("with_ref", [True, False], ids=["reference_point", "no_reference"])
+def test_ulog_without_gnss_uses_the_local_position(tmp_path, with_ref):
+    """An indoor flight (motion capture or vision): no GPS, no global position, only
+    vehicle_local_position: its positions, about the EKF's reference point or the
+    documented origin, with no receiver-bias floor."""
+    from monitor.geo import LocalFrame
+    from monitor.sources.fuse import LOCAL_ORIGIN
+    from monitor.sources.ulog import ULogSource
+
+    w = ULogWriter()
+    w.topic("vehicle_local_position", LOCAL_FIELDS)
+    for i in range(60):
+        w.add("vehicle_local_position", timestamp=5_000_000 + i * 50_000, x=0.05 * i, y=-0.02 * i, z=-1.5,
+              vx=1.0, vy=-0.4, vz=0.0, xy_valid=int(i != 7), z_valid=1, v_xy_valid=1, v_z_valid=1,
+              xy_global=int(with_ref), ref_lat=52.0 if with_ref else 0.0, ref_lon=4.0 if with_ref else 0.0,
+              ref_alt=10.0 if with_ref else 0.0)
+    path = w.write(tmp_path / "indoor.ulg")
+    source, report = ULogSource(), {}
+    samples = list(source.read(path, report))
+    assert len(samples) == 59 and report["invalid_local_position"] == 1 and report["local_position_only"] == 1
+    assert source.position_sigma_m == 0.0
+    origin = (52.0, 4.0, 10.0) if with_ref else LOCAL_ORIGIN
+    e, n, u = LocalFrame(*origin).to_enu(samples[-1].lat_deg, samples[-1].lon_deg, samples[-1].alt_m)
+    assert (float(e), float(n), float(u)) == pytest.approx((-0.02 * 59, 0.05 * 59, 1.5), abs=1e-3)
+    assert (samples[-1].vn_m_s, samples[-1].ve_m_s) == pytest.approx((1.0, -0.4))
+
+
+def test_a_tlog_vehicle_with_local_positions_only(tmp_path):
+    """Indoors (motion capture into the autopilot): LOCAL_POSITION_NED and no global
+    position. It is read about the GPS_GLOBAL_ORIGIN it sent; a second vehicle with
+    global positions in the same log is read as before, its LOCAL_POSITION_NED ignored."""
+    from monitor.geo import LocalFrame
+
+    log = Tlog(tmp_path / "indoor.tlog")
+    log.add(BOOT_UNIX + 1.0, 1, 1, heartbeat())
+    log.add(BOOT_UNIX + 1.0, 2, 1, heartbeat())
+    log.add(BOOT_UNIX + 1.1, 1, 1, mavlink2.MAVLink_gps_global_origin_message(int(52e7), int(4e7), 10_000))
+    for i in range(50):
+        boot_s, record_t = 2.0 + 0.1 * i, BOOT_UNIX + 2.02 + 0.1 * i
+        log.add(record_t, 1, 1, mavlink2.MAVLink_local_position_ned_message(
+            int(boot_s * 1e3), 0.1 * i, 0.05 * i, -1.2, 1.0, 0.5, 0.0))
+        log.add(record_t, 2, 1, gpi(boot_s, *position_north(boot_s)))
+        log.add(record_t, 2, 1, mavlink2.MAVLink_local_position_ned_message(int(boot_s * 1e3), 9.0, 9.0, -9.0, 0, 0, 0))
+    path = log.write()
+    source, report = TlogSource(), {}
+    samples = list(source.read(path, report))
+    mine = [s for s in samples if s.vehicle_id == 1]
+    assert len(mine) == 50 and len(samples) == 100 and report["local_position_only"] == 1
+    assert source.position_sigma_m == {1: 0.0}
+    e, n, u = LocalFrame(52.0, 4.0, 10.0).to_enu(mine[-1].lat_deg, mine[-1].lon_deg, mine[-1].alt_m)
+    assert (float(e), float(n), float(u)) == pytest.approx((0.05 * 49, 0.1 * 49, 1.2), abs=1e-3)
+    assert (mine[-1].vn_m_s, mine[-1].ve_m_s) == pytest.approx((1.0, 0.5))
+    other = [s for s in samples if s.vehicle_id == 2][-1]
+    assert other.lat_deg == pytest.approx(position_north(2.0 + 4.9)[0], abs=1e-7)

@@ -21,9 +21,8 @@ geodetic    ``lat``/``latitude``, ``lon``/``lng``/``longitude`` (degrees; ``lat_
             ``alt_msl``/``alt_amsl``/``altitude_amsl`` (metres)
 local       ``x``, ``y``, ``z``: east, north, up metres (motion capture with z up; ``[mm]``
             or ``[cm]`` after the names scale), or ``n``/``north``, ``e``/``east``,
-            ``d``/``down`` (NED). A local track is
-            placed at ``ORIGIN`` (latitude, longitude, AMSL altitude): only shapes and
-            times matter to the pipeline.
+            ``d``/``down`` (NED). A local track is placed at
+            ``fuse.LOCAL_ORIGIN``.
 velocity    optional, in the position's frame: ``vx vy vz`` (local ENU), ``vn ve vd``
             (NED or geodetic), m/s. Without it, velocity is estimated from the positions.
 vehicle     optional: ``sysid``, ``system_id``, ``vehicle_id``, ``id``, ``body``,
@@ -59,11 +58,9 @@ import numpy as np
 from ..errors import LogFormatError
 from ..geo import LocalFrame
 from ..messages import TelemetrySample
-from .fuse import FALLBACK_EPOCH_S, build_messages, count, fuse
+from .fuse import FALLBACK_EPOCH_S, LOCAL_ORIGIN, build_messages, count, fuse
 from .tidy import merge, tidy
 
-#: Where a local (x, y, z metres) track is placed: PX4's default SITL home.
-ORIGIN = (47.397742, 8.545594, 488.0)
 UNIX_S_MIN = 946_684_800.0  # 2000-01-01: a time at or past this is UNIX time
 MAX_ROWS = 5_000_000
 DELIMITERS = ",;\t"
@@ -311,7 +308,7 @@ class CsvTrackSource:
             pos = dict(zip(layout.pos, (a * layout.length_scale, b * layout.length_scale,
                                         c * layout.length_scale)))
             u = pos["u"] if "u" in pos else -pos["d"]
-            lat, lon, alt = LocalFrame(*ORIGIN).to_geodetic(pos["e"], pos["n"], u)
+            lat, lon, alt = LocalFrame(*LOCAL_ORIGIN).to_geodetic(pos["e"], pos["n"], u)
         nan = np.full(len(t), np.nan)
         vn = ve = vd = nan
         if layout.vel:

@@ -24,10 +24,16 @@ How it reads:
    faster than ``convert.MAX_SPEED_M_S`` is garbage: the position is kept with its
    velocity NaN (``velocity_garbage``) rather than the whole sample lost.
 5. ``tidy``: sorted per vehicle, duplicates dropped, zero velocity while moving blanked.
+
+A vehicle with no GLOBAL_POSITION_INT or GPS_RAW_INT at all (indoors: motion capture or
+vision) is read from LOCAL_POSITION_NED instead, placed about its GPS_GLOBAL_ORIGIN if it
+sent one, else about ``fuse.LOCAL_ORIGIN``; ``local_position_only`` is counted and its
+``position_sigma_m`` is 0 (no receiver bias: ``monitor.envelope``).
 """
 
 from __future__ import annotations
 
+import math
 import mmap
 import os
 import struct
@@ -35,8 +41,9 @@ from dataclasses import dataclass, field
 from typing import Iterator
 
 from ..errors import LogFormatError
+from ..geo import LocalFrame
 from ..messages import NAN, TelemetrySample
-from .fuse import count as _count, fuse
+from .fuse import LOCAL_ORIGIN, count as _count, fuse
 from .timebase import TimeBase
 from .tidy import merge, tidy
 
@@ -59,8 +66,12 @@ MESSAGES: dict[int, tuple[str, str | None, float]] = {
     29: ("SCALED_PRESSURE", "time_boot_ms", 1e-3),
     26: ("SCALED_IMU", "time_boot_ms", 1e-3),
     105: ("HIGHRES_IMU", "time_usec", 1e-6),
+    32: ("LOCAL_POSITION_NED", "time_boot_ms", 1e-3),
+    49: ("GPS_GLOBAL_ORIGIN", None, 0.0),
 }
-POSITION_MESSAGES = ("GLOBAL_POSITION_INT", "GPS_RAW_INT")
+GLOBAL_POSITION_MESSAGES = ("GLOBAL_POSITION_INT", "GPS_RAW_INT")
+POSITION_MESSAGES = GLOBAL_POSITION_MESSAGES + ("LOCAL_POSITION_NED",)
+LOCAL_MESSAGES = ("LOCAL_POSITION_NED", "GPS_GLOBAL_ORIGIN")
 
 
 def frame_length(buf, at: int) -> int:
@@ -232,6 +243,7 @@ class TlogSource:
     """``LogSource`` of ground-station ``.tlog`` files (entry point ``tlog``)."""
 
     name = "tlog"
+    position_sigma_m: dict[int, float] = {}  # by vehicle: 0 where only local positions were read
 
     @staticmethod
     def sniff(head: bytes) -> bool:
@@ -282,5 +294,58 @@ class TlogSource:
             except mav_error:  # counted in pass 1; cannot happen twice
                 continue
             messages.setdefault(r.system_id, []).append((t, r.name, fields))
+        self.position_sigma_m = {}
+        for vid, msgs in messages.items():
+            if any(name in GLOBAL_POSITION_MESSAGES for _, name, _ in msgs):
+                messages[vid] = [m for m in msgs if m[1] not in LOCAL_MESSAGES]
+            elif any(name == "LOCAL_POSITION_NED" for _, name, _ in msgs):
+                messages[vid] = local_as_global(msgs)
+                self.position_sigma_m[vid] = 0.0
+                _count(report, "local_position_only")
         per_vehicle = {vid: fuse(vid, msgs, report) for vid, msgs in messages.items()}
         return list(merge(tidy(samples, report) for _, samples in sorted(per_vehicle.items())))
+
+
+def local_as_global(messages: list[tuple[float, str, dict]]) -> list[tuple[float, str, dict]]:
+    """A vehicle's messages with each LOCAL_POSITION_NED (x, y, z NED m, vx, vy, vz m/s) as
+    GLOBAL_POSITION_INT fields about its GPS_GLOBAL_ORIGIN (the newest one before it, else
+    the first one it sent, else ``LOCAL_ORIGIN``)."""
+    origins = [(m[0], m[2]) for m in messages if m[1] == "GPS_GLOBAL_ORIGIN"]
+    frame = LocalFrame(*LOCAL_ORIGIN)
+    if origins:
+        frame = _origin_frame(origins[0][1]) or frame
+    out = []
+    for t, name, fields in messages:
+        if name == "GPS_GLOBAL_ORIGIN":
+            frame = _origin_frame(fields) or frame
+            continue
+        if name != "LOCAL_POSITION_NED":
+            out.append((t, name, fields))
+            continue
+        try:
+            x, y, z = (float(fields[k]) for k in ("x", "y", "z"))
+        except (KeyError, TypeError, ValueError):
+            out.append((t, "GLOBAL_POSITION_INT", {"time_boot_ms": fields.get("time_boot_ms")}))
+            continue  # the fuser counts the missing field
+        lat, lon, alt = frame.point_to_geodetic(y, x, -z)
+        out.append((t, "GLOBAL_POSITION_INT", {
+            "time_boot_ms": fields.get("time_boot_ms"), "lat": lat * 1e7, "lon": lon * 1e7, "alt": alt * 1e3,
+            "vx": _cm_s(fields.get("vx")), "vy": _cm_s(fields.get("vy")), "vz": _cm_s(fields.get("vz"))}))
+    return out
+
+
+def _origin_frame(fields: dict) -> LocalFrame | None:
+    try:
+        lat, lon, alt = fields["latitude"] * 1e-7, fields["longitude"] * 1e-7, fields["altitude"] * 1e-3
+    except (KeyError, TypeError):
+        return None
+    if not (abs(lat) <= 90 and abs(lon) <= 180 and math.isfinite(alt)) or (lat == 0 and lon == 0):
+        return None
+    return LocalFrame(lat, lon, alt)
+
+
+def _cm_s(value) -> float | None:
+    try:
+        return float(value) * 100.0
+    except (TypeError, ValueError):
+        return None

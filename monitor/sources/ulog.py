@@ -11,6 +11,11 @@ Topics (instance 0 of each):
   ``alt`` mm in older PX4, ``latitude_deg``/``longitude_deg``/``altitude_msl_m`` in
   newer). A GPS position with ``fix_type < 3`` is ``no_fix``; an EKF position while the
   GPS's latest ``fix_type < 3``, or with ``dead_reckoning`` set, is ``unhealthy_fix``.
+  With neither (indoors: motion capture or vision), ``vehicle_local_position`` x, y, z
+  where ``xy_valid`` and ``z_valid`` (else ``invalid_local_position``), placed about its
+  ``ref_lat``/``ref_lon``/``ref_alt`` when ``xy_global``, else about
+  ``fuse.LOCAL_ORIGIN``; ``local_position_only`` is counted and ``position_sigma_m`` is 0
+  (no receiver bias: ``monitor.envelope``).
 - velocity: ``vehicle_local_position`` vx, vy, vz (NED m/s) where ``v_xy_valid`` /
   ``v_z_valid``, else the GPS's ``vel_n/e/d_m_s`` where ``vel_ned_valid``, else NaN.
 - attitude: ``vehicle_attitude`` quaternion ``q`` → roll, pitch, yaw.
@@ -42,8 +47,10 @@ from typing import Any, Iterator
 import numpy as np
 
 from ..errors import LogFormatError
+from ..geo import LocalFrame
 from ..messages import TelemetrySample
-from .fuse import FALLBACK_EPOCH_S, build_messages, count, fuse, latest_before, quaternion_to_euler
+from .fuse import (FALLBACK_EPOCH_S, LOCAL_ORIGIN, build_messages, count, fuse, latest_before,
+                   quaternion_to_euler)
 from .tidy import tidy
 
 MAGIC = b"ULog\x01\x12\x35"
@@ -148,6 +155,7 @@ class ULogSource:
     """``LogSource`` of PX4 ULog files (entry point ``ulog``)."""
 
     name = "ulog"
+    position_sigma_m: float | None = None  # 0 for a log with local positions only
 
     @staticmethod
     def sniff(head: bytes) -> bool:
@@ -189,13 +197,21 @@ class ULogSource:
         vehicle_id = 1
         if status is not None and "system_id" in status and len(status["system_id"]):
             vehicle_id = int(np.median(status["system_id"])) or 1
+        self.position_sigma_m = None
         if glob is None and gps is None:
-            count(report, "no_position_topic")
-            return []
+            if local is None or not self._local_usable(local):
+                count(report, "no_position_topic")
+                return []
+            # No GNSS at all (indoors, motion capture or vision): the EKF's local position.
+            count(report, "local_position_only")
+            self.position_sigma_m = 0.0
         offset = utc_offset_s(gps, float(log.start_timestamp), report)
 
         # Positions, with their fix checks.
-        if glob is not None:
+        if glob is None and gps is None:
+            t_us, lat, lon, alt, keep = self._local_positions(local)
+            count(report, "invalid_local_position", int((~keep).sum()))
+        elif glob is not None:
             t_us = np.asarray(glob["timestamp"], dtype=float)
             lat = np.asarray(glob["lat"], dtype=float)
             lon = np.asarray(glob["lon"], dtype=float)
@@ -227,6 +243,33 @@ class ULogSource:
         messages = build_messages(t_us * 1e-6, positions, self._extras(log), MAX_AGE_S)
         placed = [(t + offset, name, fields) for t, name, fields in messages]
         return tidy(fuse(vehicle_id, placed, report), report)
+
+    @staticmethod
+    def _local_usable(local: dict) -> bool:
+        return all(k in local for k in ("x", "y", "z")) and bool(
+            np.asarray(local.get("xy_valid", np.ones(1)), dtype=bool).any())
+
+    @staticmethod
+    def _local_positions(local: dict):
+        """``vehicle_local_position`` x, y, z (NED m) as geodetic positions: about its
+        reference point where ``xy_global`` says it has one, else about ``LOCAL_ORIGIN``."""
+        n = len(local["timestamp"])
+        ones = np.ones(n, dtype=bool)
+        keep = (np.asarray(local.get("xy_valid", ones), dtype=bool)
+                & np.asarray(local.get("z_valid", ones), dtype=bool))
+        origin = LOCAL_ORIGIN
+        if "xy_global" in local and "ref_lat" in local and "ref_lon" in local:
+            has_ref = np.asarray(local["xy_global"], dtype=bool) & keep
+            if has_ref.any():
+                k = int(np.argmax(has_ref))
+                ref = (float(local["ref_lat"][k]), float(local["ref_lon"][k]),
+                       float(local["ref_alt"][k]) if "ref_alt" in local else LOCAL_ORIGIN[2])
+                if all(math.isfinite(v) for v in ref) and abs(ref[0]) <= 90 and abs(ref[1]) <= 180:
+                    origin = ref
+        x, y, z = (np.asarray(local[k], dtype=float) for k in ("x", "y", "z"))
+        keep &= np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
+        lat, lon, alt = LocalFrame(*origin).to_geodetic(y, x, -z)
+        return np.asarray(local["timestamp"], dtype=float), lat, lon, alt, keep
 
     @staticmethod
     def _velocity(t_us: np.ndarray, local: dict | None, gps: dict | None):
