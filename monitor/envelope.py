@@ -29,6 +29,10 @@ How a radius is made::
   (``f_bounds``): the track's own positions carry the GPS bias the vehicle cannot see,
   so checked against them a prediction looks better than it is against the truth at
   short horizons; the vehicle's residuals may widen the table's radius, never narrow it.
+  Positions without such a bias (motion capture: the log source's ``position_sigma_m``)
+  may narrow it too, to ``UNBIASED_F_BOUNDS``: there what the track records is the truth,
+  and a vehicle far slower and steadier than the simulator's (indoors) gets tubes of its
+  own size instead of the table's.
 
 Whatever the table says, no radius is smaller than the p-quantile of a consumer GNSS
 position error (``GNSS_SIGMA_M``; 4.0 m at 95 %): the receiver's own bias is invisible in
@@ -80,6 +84,8 @@ _EPS = 1e-9
 #: Radial RMS (m) of a consumer GNSS position error that no telemetry reveals (the bias of
 #: the receiver's solution): the radius never falls below its p-quantile (4.0 m at 95 %).
 GNSS_SIGMA_M = 2.3
+#: ``f_bounds`` for positions with no hidden bias (see the module docstring).
+UNBIASED_F_BOUNDS = (0.1, 6.0)
 #: The online factor's step ``gamma`` is per this much flight time.
 ACI_TIME_UNIT_S = 0.1
 

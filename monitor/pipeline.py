@@ -21,7 +21,7 @@ import numpy as np
 
 from . import registry
 from .config import Config
-from .envelope import Envelope
+from .envelope import UNBIASED_F_BOUNDS, Envelope
 from .errors import MonitorError, TelemetryRejected
 from .geo import LocalFrame
 from .messages import Alert, Prediction, StateEstimate, TelemetrySample
@@ -58,7 +58,7 @@ class VehiclePipeline:
     def __init__(self, vehicle_id: int, cfg: Config, fences: list | None = None,
                  position_sigma_m: float | None = None):
         """``position_sigma_m``: the hidden error of the positions when they are not a GNSS
-        receiver's (the envelope's floor, see ``monitor.envelope``)."""
+        receiver's (the envelope's floor and online bounds, see ``monitor.envelope``)."""
         p = cfg.pipeline
         self.vehicle_id = vehicle_id
         self.cfg = cfg
@@ -68,8 +68,9 @@ class VehiclePipeline:
         self.classifier = registry.create("uavmon.classifiers", p.classifier, p.options.get(p.classifier))
         self.predictor = registry.create("uavmon.predictors", p.predictor, p.options.get(p.predictor))
         self.model_name = getattr(self.predictor, "name", p.predictor)
-        floor = {} if position_sigma_m is None else {"gnss_sigma_m": float(position_sigma_m)}
-        self.envelope = Envelope.load(self.model_name, p.probability, **floor)
+        unbiased = {} if position_sigma_m is None else {"gnss_sigma_m": float(position_sigma_m),
+                                                         "f_bounds": UNBIASED_F_BOUNDS}
+        self.envelope = Envelope.load(self.model_name, p.probability, **unbiased)
         self.horizons_s = np.asarray(p.horizons_s, dtype=float)
         self.fences = list(fences or [])
         self._geofence = None

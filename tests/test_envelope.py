@@ -255,3 +255,31 @@ def test_a_track_reset_forgets_pending_predictions_but_keeps_the_factor():
     track.append(row)
     env.radii(PredictedPath(hs, np.array([[0.0, 0, 0]]), np.array([1.0])), "level", track)
     assert env.factors(track)[0] == pytest.approx(f)
+
+
+@pytest.mark.parametrize("unbiased", [False, True], ids=["gnss", "motion_capture"])
+def test_only_unbiased_positions_let_the_online_factor_narrow_the_radius(unbiased):
+    """Sigma 3x too large: with GNSS positions (a bias they cannot show) the factor stays at 1
+    and the envelope over-covers; motion-capture positions let it narrow towards p."""
+    from monitor.envelope import UNBIASED_F_BOUNDS
+
+    rng = np.random.default_rng(4)
+    env = Envelope("none", 0.95, **({"gnss_sigma_m": 0.0, "f_bounds": UNBIASED_F_BOUNDS} if unbiased else {}))
+    track = Track(400)
+    hs = np.array([1.0, 3.0])
+    hits = []
+    for i in range(6000):
+        row = np.full(len(COLUMNS), np.nan)
+        row[0], row[-1] = i * 0.1, 0.0
+        row[1:4] = 0.0
+        track.append(row)
+        centres = np.zeros((2, 3))
+        centres[:, :2] = rng.normal(0.0, 1.0, size=(2, 2))  # truth is the origin
+        r = env.radii(PredictedPath(hs, centres, np.full(2, 3.0)), "level", track)
+        if i > 3000:
+            hits.append(np.linalg.norm(centres, axis=1) <= r)
+    cover = np.mean(hits, axis=0)
+    if unbiased:
+        assert np.all(env.factors(track) < 0.7) and np.all(cover < 0.975), cover
+    else:
+        assert np.all(env.factors(track) == 1.0) and np.all(cover > 0.995), cover
