@@ -120,3 +120,15 @@ def test_a_preamble_is_skipped_and_millimetres_are_scaled(tmp_path):
     assert name == "csv" and len(samples) == 120
     e, n, u = LocalFrame(*ORIGIN).to_enu(samples[-1].lat_deg, samples[-1].lon_deg, samples[-1].alt_m)
     assert (float(e), float(n), float(u)) == pytest.approx((1.19, -0.5, 1.5), abs=1e-4)
+
+
+def test_a_blank_separated_tum_trajectory(tmp_path):
+    path = tmp_path / "stamped_groundtruth.txt"
+    path.write_text("# timestamp tx ty tz qx qy qz qw\n"
+                    + "".join(f"{1540821844.0 + 0.01 * k:.6f}   {0.03 * k:.4f} 0.5 {1.0 + 0.001 * k:.4f} 0 0 0 1\n"
+                              for k in range(300)))
+    name, samples, report, source = _read(path)
+    assert name == "csv" and len(samples) == 300 and "no_utc_time" not in report
+    assert samples[0].t_s == pytest.approx(1540821844.0)
+    e, n, u = LocalFrame(*ORIGIN).to_enu(samples[-1].lat_deg, samples[-1].lon_deg, samples[-1].alt_m)
+    assert (float(e), float(n), float(u)) == pytest.approx((0.03 * 299, 0.5, 1.299), abs=1e-3)

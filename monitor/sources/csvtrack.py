@@ -2,7 +2,7 @@
 
 In: a text table whose header row (the first of its first ``HEADER_LINES`` lines that names
 a time column and three position columns: a preamble is skipped; a leading ``#`` or ``%`` is
-ignored) says what each column is; comma, semicolon or tab separated. Out: one vehicle's
+ignored) says what each column is; comma, semicolon, tab or blank separated. Out: one vehicle's
 samples (or several, with an id column) in time order, each row's position through the same
 conversion and checks as live telemetry.
 
@@ -19,7 +19,7 @@ time        ``t``, ``time``, ``timestamp``, ``stamp``, ``header.stamp``, ``%time
 geodetic    ``lat``/``latitude``, ``lon``/``lng``/``longitude`` (degrees; ``lat_e7``
             style 1e-7 integers when the name ends in ``e7``), ``alt``/``altitude``/
             ``alt_msl``/``alt_amsl``/``altitude_amsl`` (metres)
-local       ``x``, ``y``, ``z``: east, north, up metres (motion capture with z up; ``[mm]``
+local       ``x``, ``y``, ``z`` (or ``tx``…, ``px``…): east, north, up metres (motion capture with z up; ``[mm]``
             or ``[cm]`` after the names scale), or ``n``/``north``, ``e``/``east``,
             ``d``/``down`` (NED). A local track is placed at
             ``fuse.LOCAL_ORIGIN``.
@@ -74,7 +74,7 @@ _GEO = {"lat": ("lat", "latitude", "lat_deg", "latitude_deg", "lat_e7", "late7")
         "lon": ("lon", "lng", "longitude", "lon_deg", "longitude_deg", "lon_e7", "lone7"),
         "alt": ("alt", "altitude", "alt_m", "alt_msl", "alt_amsl", "altitude_amsl",
                 "altitude_msl", "altitudeamsl", "height", "alt_msl_m")}
-_ENU = {"e": ("x",), "n": ("y",), "u": ("z",)}
+_ENU = {"e": ("x", "tx", "px", "x_m"), "n": ("y", "ty", "py", "y_m"), "u": ("z", "tz", "pz", "z_m")}
 _NED = {"n": ("n", "north"), "e": ("e", "east"), "d": ("d", "down")}
 _VEL_ENU = {"e": ("vx", "v_x", "vel_x", "velocity_x"), "n": ("vy", "v_y", "vel_y", "velocity_y"),
             "u": ("vz", "v_z", "vel_z", "velocity_z")}
@@ -159,14 +159,23 @@ def _find_header(lines: list[str]) -> tuple[int, "_Layout", str] | None:
             line = line.lstrip("#%").strip()
         delim = max(DELIMITERS, key=line.count)
         if line.count(delim) < 3:
-            continue
+            if len(line.split()) < 4:
+                continue
+            delim = " "  # whitespace-separated (TUM and UZH-FPV ground truth)
         try:
-            layout = _Layout(next(csv.reader([line], delimiter=delim)))
+            layout = _Layout(_split(line, delim))
         except csv.Error:
             continue
         if layout.usable:
             return i, layout, delim
     return None
+
+
+def _split(line: str, delim: str) -> list[str]:
+    """The fields of one line: ``csv`` quoting for a delimiter, runs of blanks for " "."""
+    if delim == " ":
+        return line.split()
+    return next(csv.reader([line], delimiter=delim), [])
 
 
 def _time_value(text: str) -> float:
@@ -249,7 +258,7 @@ class CsvTrackSource:
         rows, damage = [], ""
         for k, line in enumerate(lines[start:]):
             try:
-                row = next(csv.reader([line], delimiter=delim), [])
+                row = _split(line, delim)
             except csv.Error:  # a NUL byte, an unclosed quote
                 count(report, "bad_record")
                 continue
