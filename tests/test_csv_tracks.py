@@ -132,3 +132,43 @@ def test_a_blank_separated_tum_trajectory(tmp_path):
     assert samples[0].t_s == pytest.approx(1540821844.0)
     e, n, u = LocalFrame(*ORIGIN).to_enu(samples[-1].lat_deg, samples[-1].lon_deg, samples[-1].alt_m)
     assert (float(e), float(n), float(u)) == pytest.approx((0.03 * 299, 0.5, 1.299), abs=1e-3)
+
+
+def test_an_optitrack_motive_export_is_read_y_up_in_metres(tmp_path):
+    """Motive's layout: metadata, type / name / id rows, Rotation-Position groups, then
+    ``Frame,Time (Seconds),X,Y,Z,W,X,Y,Z`` per rigid body; y-up, here in millimetres."""
+    head = ["Format Version,1.23,Take Name,flight,Capture Frame Rate,100.000000,Rotation Type,Quaternion,"
+            "Length Units,Millimeters,Coordinate Space,Global", "",
+            ",,Rigid Body,Rigid Body,Rigid Body,Rigid Body,Rigid Body,Rigid Body,Rigid Body,Marker,Marker,Marker",
+            ",,cf1,cf1,cf1,cf1,cf1,cf1,cf1,cf1:M1,cf1:M1,cf1:M1",
+            ",,1,1,1,1,1,1,1,2,2,2",
+            ",,Rotation,Rotation,Rotation,Rotation,Position,Position,Position,Position,Position,Position",
+            "Frame,Time (Seconds),X,Y,Z,W,X,Y,Z,X,Y,Z"]
+    rows = [f"{k},{k / 100:.6f},0,0,0,1,{20.0 * k:.1f},1500.0,{-10.0 * k:.1f},9,9,9" for k in range(200)]
+    rows[50] = "50,0.500000,,,,,,,,,,"  # occluded: no position
+    path = tmp_path / "Take 2026-05-01 Flight.csv"
+    path.write_text("\n".join(head + rows) + "\n")
+    name, samples, report, source = _read(path)
+    assert name == "csv" and len(samples) == 199 and report["bad_record"] == 1
+    assert source.position_sigma_m == 0.0
+    e, n, u = LocalFrame(*ORIGIN).to_enu(samples[-1].lat_deg, samples[-1].lon_deg, samples[-1].alt_m)
+    assert (float(e), float(n), float(u)) == pytest.approx((0.02 * 199, 0.01 * 199, 1.5), abs=1e-3)
+    # cut mid-row: what came before, then one line
+    path.write_text("\n".join(head + rows[:120]) + "\n120,1.200000,0,0")
+    _, source = open_log(str(path))
+    got = []
+    with pytest.raises(LogFormatError, match="truncated Motive export"):
+        got.extend(source.read(str(path), {}))
+    assert len(got) == 119
+
+
+def test_a_vicon_objects_export_is_read_from_frames_in_millimetres(tmp_path):
+    lines = ["Objects", "100", ",,drone,,,,,", "Frame,Sub Frame,RX,RY,RZ,TX,TY,TZ", ",,deg,deg,deg,mm,mm,mm"]
+    lines += [f"{k + 1},0,0,0,0,{30.0 * k:.1f},-400,{1000 + 2.0 * k:.1f}" for k in range(150)]
+    path = tmp_path / "vicon.csv"
+    path.write_text("\n".join(lines) + "\n")
+    name, samples, report, _ = _read(path)
+    assert name == "csv" and len(samples) == 150 and report["no_utc_time"] == 1
+    assert samples[1].t_s - samples[0].t_s == pytest.approx(0.01)
+    e, n, u = LocalFrame(*ORIGIN).to_enu(samples[-1].lat_deg, samples[-1].lon_deg, samples[-1].alt_m)
+    assert (float(e), float(n), float(u)) == pytest.approx((0.03 * 149, -0.4, 1.298), abs=1e-3)

@@ -30,6 +30,13 @@ vehicle     optional: ``sysid``, ``system_id``, ``vehicle_id``, ``id``, ``body``
             values are numbered 1, 2, … in order of appearance.
 ==========  ==================================================================
 
+Two motion-capture exports with several header rows are recognised by their first line
+and turned into such a table first (``_normalise``): OptiTrack Motive's (``Format
+Version``…; each rigid body's Position columns, y-up as Motive's default, in its ``Length
+Units``) and Vicon's object export (``Objects``/``Segments``, the frame rate, names,
+``Frame,Sub Frame,…,TX,TY,TZ`` and a units row; time from the frame numbers). A frame
+without a position (an occluded body) is a ``bad_record``.
+
 A local track's positions are taken as motion capture's: no hidden error
 (``position_sigma_m = 0``), so the envelope has no GNSS floor (``monitor.envelope``); a
 geodetic one keeps it.
@@ -150,6 +157,122 @@ class _Layout:
         return self.time >= 0 and bool(self.frame)
 
 
+def _cells(line: str) -> list[str]:
+    try:
+        return [c.strip() for c in next(csv.reader([line]), [])]
+    except csv.Error:
+        return []
+
+
+def _unit_scale(unit: str) -> float:
+    unit = unit.strip().lower()
+    return {"millimeters": 1e-3, "millimetres": 1e-3, "mm": 1e-3, "centimeters": 1e-2,
+            "centimetres": 1e-2, "cm": 1e-2}.get(unit, 1.0)
+
+
+def _table(rows: list[str], last: str, width: int) -> list[str]:
+    """A normalised ``body,time_s,x,y,z`` table. A last source line with fewer than
+    ``width`` cells was cut short: it ends the table as a one-cell row, which ``_rows``
+    reports as the truncation it is (when the file does not end with a newline)."""
+    out = ["body,time_s,x,y,z", *rows]
+    if len(_cells(last)) < width:
+        out.append(_cells(last)[0] if _cells(last) else "")
+    return out
+
+
+def _motive(lines: list[str]) -> list[str] | None:
+    """OptiTrack Motive's CSV export (``Format Version`` first; rows for type, name, id,
+    Rotation/Position, then ``Frame,Time (Seconds),X,Y,Z,…``) as ``body,time_s,x,y,z``: each
+    rigid body's position, y-up (Motive's default) turned to east = X, north = −Z, up = Y,
+    in metres by the ``Length Units`` of the first line."""
+    first = _cells(lines[0])
+    meta = {first[i].lower(): first[i + 1] for i in range(0, len(first) - 1, 2)}
+    head = next((i for i, line in enumerate(lines[:HEADER_LINES]) if line.lower().startswith("frame,")), -1)
+    if head < 2:
+        return None
+    cols, group = _cells(lines[head]), [c.lower() for c in _cells(lines[head - 1])]
+    type_row = next((i for i in range(1, head) if "Rigid Body" in lines[i]), -1)
+    kinds = [c.lower() for c in _cells(lines[type_row])] if type_row > 0 else []
+    names = _cells(lines[type_row + 1]) if type_row > 0 else []
+    bodies: dict[str, dict[str, int]] = {}
+    for j, col in enumerate(cols):
+        if j < len(group) and group[j] == "position" and j < len(kinds) and kinds[j] == "rigid body":
+            bodies.setdefault(names[j] if j < len(names) else "1", {})[col.lower()] = j
+    bodies = {b: c for b, c in bodies.items() if {"x", "y", "z"} <= set(c)}
+    if not bodies or len(cols) < 2:
+        return None
+    scale = _unit_scale(meta.get("length units", "meters"))
+    rows = []
+    for line in lines[head + 1:]:
+        cells = _cells(line)
+        if len(cells) < len(cols):
+            continue
+        for body, c in bodies.items():
+            try:
+                x, y, z = (float(cells[c[k]]) * scale for k in ("x", "y", "z"))
+            except ValueError:
+                rows.append(f"{body},{cells[1]},,,")  # an untracked frame: counted as bad
+                continue
+            rows.append(f"{body},{cells[1]},{x:.6f},{-z:.6f},{y:.6f}")
+    return _table(rows, lines[-1], len(cols))
+
+
+def _vicon(lines: list[str]) -> list[str] | None:
+    """Vicon's CSV export of objects (``Objects``/``Segments`` first, then the frame rate,
+    the object names, ``Frame,Sub Frame,RX,RY,RZ,TX,TY,TZ…`` and a units row) as
+    ``body,time_s,x,y,z``: time from frame numbers and rate, TX/TY/TZ z-up, in metres."""
+    if len(lines) < 5:
+        return None
+    try:
+        rate = float(_cells(lines[1])[0])
+    except (IndexError, ValueError):
+        return None
+    names, cols = _cells(lines[2]), [c.lower() for c in _cells(lines[3])]
+    units = _cells(lines[4])
+    if not cols or cols[0] != "frame" or rate <= 0:
+        return None
+    bodies: dict[str, dict[str, int]] = {}
+    current = ""
+    for j, col in enumerate(cols):
+        if j < len(names) and names[j]:
+            current = names[j]
+        if col in ("tx", "ty", "tz") and current:
+            bodies.setdefault(current, {})[col] = j
+    bodies = {b: c for b, c in bodies.items() if len(c) == 3}
+    if not bodies:
+        return None
+    rows = []
+    for line in lines[5:]:
+        cells = _cells(line)
+        if len(cells) < len(cols):
+            continue
+        try:
+            t = (float(cells[0]) + (float(cells[1]) if cells[1] else 0.0)) / rate
+        except ValueError:
+            continue
+        for body, c in bodies.items():
+            try:
+                x, y, z = (float(cells[c[k]]) * _unit_scale(units[c[k]] if c[k] < len(units) else "")
+                           for k in ("tx", "ty", "tz"))
+            except ValueError:
+                rows.append(f"{body},{t:.6f},,,")  # an occluded frame: counted as bad
+                continue
+            rows.append(f"{body},{t:.6f},{x:.6f},{y:.6f},{z:.6f}")
+    return _table(rows, lines[-1], len(cols))
+
+
+def _normalise(lines: list[str]) -> tuple[list[str], str]:
+    """Motion-capture exports with several header rows as a one-header table, and which
+    export it was ('' for any other table, returned as it is)."""
+    first = lines[0].strip().lower() if lines else ""
+    table = None
+    if first.startswith("format version"):
+        table, kind = _motive(lines), "Motive"
+    elif first.rstrip(",") in ("objects", "segments"):
+        table, kind = _vicon(lines), "Vicon"
+    return (table, kind) if table is not None else (lines, "")
+
+
 def _find_header(lines: list[str]) -> tuple[int, "_Layout", str] | None:
     """(line index, layout, delimiter) of the first of the first ``HEADER_LINES`` lines that
     names a track's columns (a preamble of metadata lines is skipped); None if none does."""
@@ -221,7 +344,7 @@ class CsvTrackSource:
                 text = head[:-3].decode("utf-8-sig")
             except UnicodeDecodeError:
                 return False
-        return _find_header(text.splitlines()) is not None
+        return _find_header(_normalise(text.splitlines())[0]) is not None
 
     def read(self, path: str, report: dict[str, int]) -> Iterator[TelemetrySample]:
         path = os.fspath(path)
@@ -245,7 +368,7 @@ class CsvTrackSource:
             text = data.decode("utf-8-sig")
         except UnicodeDecodeError as e:
             raise LogFormatError(f"{path}: not a text CSV track (byte {e.start} is not UTF-8)") from e
-        lines = text.splitlines()
+        lines, export = _normalise(text.splitlines())
         found = _find_header(lines)
         if found is None:
             raise LogFormatError(f"{path}: not a CSV track (no header naming a time and x, y, z "
@@ -267,7 +390,8 @@ class CsvTrackSource:
             last = start + k + 1 == len(lines)
             if len(row) < layout.width:
                 if last and not ended_cleanly:
-                    damage = (f"{path}: truncated CSV track: the last row (line {start + k + 1}) "
+                    damage = (f"{path}: truncated {export} export: its last row is cut short" if export else
+                              f"{path}: truncated CSV track: the last row (line {start + k + 1}) "
                               f"has {len(row)} of {layout.width} fields")
                     break
                 count(report, "bad_record")
