@@ -19,10 +19,10 @@ time        ``t``, ``time``, ``timestamp``, ``stamp``, ``header.stamp``, ``%time
 geodetic    ``lat``/``latitude``, ``lon``/``lng``/``longitude`` (degrees; ``lat_e7``
             style 1e-7 integers when the name ends in ``e7``), ``alt``/``altitude``/
             ``alt_msl``/``alt_amsl``/``altitude_amsl`` (metres)
-local       ``x``, ``y``, ``z`` (or ``tx``…, ``px``…): east, north, up metres (motion capture with z up; ``[mm]``
-            or ``[cm]`` after the names scale), or ``n``/``north``, ``e``/``east``,
-            ``d``/``down`` (NED). A local track is placed at
-            ``fuse.LOCAL_ORIGIN``.
+local       ``x``, ``y``, ``z`` (or ``tx``…, ``px``…): east, north, up metres (motion
+            capture with z up; ``[mm]`` or ``[cm]`` after the names scale), or
+            ``n``/``north``, ``e``/``east``, ``d``/``down`` (NED). A local track is placed
+            at ``fuse.LOCAL_ORIGIN``.
 velocity    optional, in the position's frame: ``vx vy vz`` (local ENU), ``vn ve vd``
             (NED or geodetic), m/s. Without it, velocity is estimated from the positions.
 vehicle     optional: ``sysid``, ``system_id``, ``vehicle_id``, ``id``, ``body``,
@@ -38,8 +38,8 @@ Units``) and Vicon's object export (``Objects``/``Segments``, the frame rate, na
 without a position (an occluded body) is a ``bad_record``.
 
 A local track's positions are taken as motion capture's: no hidden error
-(``position_sigma_m = 0``), so the envelope has no GNSS floor (``monitor.envelope``); a
-geodetic one keeps it.
+(``position_sigma_m = 0``), so the envelope has no GNSS floor and its online factor may
+narrow the radius (``monitor.envelope``); a geodetic one is a receiver's.
 
 Attitude columns (quaternions) are not read: motion-capture body frames follow no one
 convention, and the predictors fall back to the course when attitude is missing.
@@ -68,7 +68,7 @@ from ..messages import TelemetrySample
 from .fuse import FALLBACK_EPOCH_S, LOCAL_ORIGIN, build_messages, count, fuse
 from .tidy import merge, tidy
 
-UNIX_S_MIN = 946_684_800.0  # 2000-01-01: a time at or past this is UNIX time
+UNIX_S_MIN = FALLBACK_EPOCH_S  # 2000-01-01: a time at or past this is UNIX time
 MAX_ROWS = 5_000_000
 DELIMITERS = ",;\t"
 HEADER_LINES = 20
