@@ -84,8 +84,10 @@ _EPS = 1e-9
 #: Radial RMS (m) of a consumer GNSS position error that no telemetry reveals (the bias of
 #: the receiver's solution): the radius never falls below its p-quantile (4.0 m at 95 %).
 GNSS_SIGMA_M = 2.3
-#: ``f_bounds`` for positions with no hidden bias (see the module docstring).
+#: ``f_bounds`` for positions with no hidden bias (see the module docstring): a hidden
+#: error (``position_sigma_m``) of at most ``UNBIASED_SIGMA_M`` (motion capture, RTK).
 UNBIASED_F_BOUNDS = (0.1, 6.0)
+UNBIASED_SIGMA_M = 0.1
 #: The online factor's step ``gamma`` is per this much flight time.
 ACI_TIME_UNIT_S = 0.1
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from . import registry
 from .config import Config
-from .envelope import UNBIASED_F_BOUNDS, Envelope
+from .envelope import UNBIASED_F_BOUNDS, UNBIASED_SIGMA_M, Envelope
 from .errors import MonitorError, TelemetryRejected
 from .geo import LocalFrame
 from .messages import Alert, Prediction, StateEstimate, TelemetrySample
@@ -68,9 +68,12 @@ class VehiclePipeline:
         self.classifier = registry.create("uavmon.classifiers", p.classifier, p.options.get(p.classifier))
         self.predictor = registry.create("uavmon.predictors", p.predictor, p.options.get(p.predictor))
         self.model_name = getattr(self.predictor, "name", p.predictor)
-        unbiased = {} if position_sigma_m is None else {"gnss_sigma_m": float(position_sigma_m),
-                                                         "f_bounds": UNBIASED_F_BOUNDS}
-        self.envelope = Envelope.load(self.model_name, p.probability, **unbiased)
+        hidden: dict = {}
+        if position_sigma_m is not None:
+            hidden["gnss_sigma_m"] = float(position_sigma_m)
+            if position_sigma_m <= UNBIASED_SIGMA_M:
+                hidden["f_bounds"] = UNBIASED_F_BOUNDS
+        self.envelope = Envelope.load(self.model_name, p.probability, **hidden)
         self.horizons_s = np.asarray(p.horizons_s, dtype=float)
         self.fences = list(fences or [])
         self._geofence = None

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 from pathlib import Path
 
 from . import config as config_mod
@@ -32,11 +33,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="FILE", help="service config (TOML): pipeline and fences")
     p.add_argument("--predictor", help="predictor plugin (default: the config's)")
     p.add_argument("--classifier", help="classifier plugin (default: the config's)")
+    p.add_argument("--position-sigma", type=float, metavar="M",
+                   help="hidden error (radial RMS, m) of the log's positions, for the envelope: 0 for "
+                        "motion capture or RTK (no receiver-bias floor); default: the source's (a GNSS "
+                        "receiver's, or 0 for local tracks)")
 
 
 def replay_file(path: str, store: HistoryStore, cfg: config_mod.Config, fences: list,
-                per_vehicle: dict[int, list]) -> dict[int, int]:
-    """Replay one log into ``store``; returns {vehicle id: flight id}."""
+                per_vehicle: dict[int, list], position_sigma_m: float | None = None) -> dict[int, int]:
+    """Replay one log into ``store``; returns {vehicle id: flight id}. ``position_sigma_m``
+    overrides the source's own (``LogSource``)."""
     if not Path(path).is_file():
         raise InputError(f"{path}: no such file")
     source_name, source = open_log(path)
@@ -51,7 +57,8 @@ def replay_file(path: str, store: HistoryStore, cfg: config_mod.Config, fences: 
             vid = sample.vehicle_id
             pipe = pipelines.get(vid)
             if pipe is None:
-                sigma = getattr(source, "position_sigma_m", None)
+                sigma = position_sigma_m if position_sigma_m is not None else getattr(
+                    source, "position_sigma_m", None)
                 sigma = sigma.get(vid) if isinstance(sigma, dict) else sigma
                 pipe = pipelines[vid] = VehiclePipeline(vid, cfg, fences + per_vehicle.get(vid, []), sigma)
                 flights[vid] = store.open_flight(vid, f"replay:{source_name}:{Path(path).name}", sample.t_s)
@@ -81,6 +88,9 @@ def replay_file(path: str, store: HistoryStore, cfg: config_mod.Config, fences: 
 
 
 def run(args: argparse.Namespace) -> int:
+    sigma = args.position_sigma
+    if sigma is not None and not (math.isfinite(sigma) and 0.0 <= sigma <= 100.0):
+        raise InputError(f"--position-sigma: must be 0..100 m, got {sigma!r}")
     cfg = config_mod.load(args.config)
     cfg = config_mod.replace(
         cfg, geofence={"files": tuple(args.geofence) if args.geofence else None},
@@ -89,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
     store = HistoryStore(args.db, cfg.database.batch_size)
     try:
         for path in args.logs:
-            flights = replay_file(path, store, cfg, fences, per_vehicle)
+            flights = replay_file(path, store, cfg, fences, per_vehicle, sigma)
             if not flights:
                 log.warning("%s: no vehicle with a position fix", path)
             for vid, fid in flights.items():

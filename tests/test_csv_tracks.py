@@ -172,3 +172,14 @@ def test_a_vicon_objects_export_is_read_from_frames_in_millimetres(tmp_path):
     assert samples[1].t_s - samples[0].t_s == pytest.approx(0.01)
     e, n, u = LocalFrame(*ORIGIN).to_enu(samples[-1].lat_deg, samples[-1].lon_deg, samples[-1].alt_m)
     assert (float(e), float(n), float(u)) == pytest.approx((0.03 * 149, -0.4, 1.298), abs=1e-3)
+
+
+def test_replay_position_sigma_overrides_the_source_and_is_checked(tmp_path):
+    path, db = tmp_path / "track.csv", str(tmp_path / "t.db")
+    assert _uavmon("sim", "--vehicles", "1", "--seed", "43", "--duration", "40", "--track-csv", str(path)).returncode == 0
+    r = _uavmon("replay", str(path), "--db", db, "--position-sigma", "nan")
+    assert r.returncode == 2 and r.stderr.strip().endswith("--position-sigma: must be 0..100 m, got nan")
+    assert _uavmon("replay", str(path), "--db", db, "--position-sigma", str(GNSS_SIGMA_M)).returncode == 0
+    with HistoryStore(db, create=False) as store:
+        radii = store.arrays("predictions")["radius_m"]
+    assert radii.min() >= math.sqrt(-math.log(0.05)) * GNSS_SIGMA_M - 0.01  # the receiver's floor, kept
