@@ -612,6 +612,10 @@ PRECISE_MIN_ROWS = 10
 #: The position-only arc of precise positions spans only the newest this many seconds: it
 #: need not average noise away, and a longer arc lags a change of speed or turn.
 PRECISE_ARC_WINDOW_S = 0.6
+#: Slowest ground speed (m/s) whose course the turn-rate fits and the arc use: below it GNSS
+#: noise swamps the course; precise positions define it down to a slow indoor drone's.
+COURSE_MIN_SPEED_M_S = 1.0
+PRECISE_MIN_SPEED_M_S = 0.3
 
 
 def precise_positions(rows: np.ndarray, tc: np.ndarray) -> bool:
@@ -633,7 +637,8 @@ def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_veloci
     Position: a robust (glitch rejecting) quadratic fit at the newest row. Velocity: the
     reported one when it agrees with the positions; else position, velocity and turn rate
     come from ``arc_fit`` through the kept positions (the newest ``PRECISE_ARC_WINDOW_S`` of
-    them when they are ``precise_positions``). Turn rate: the slope
+    them when they are ``precise_positions``, which also define the course down to
+    ``PRECISE_MIN_SPEED_M_S`` instead of ``COURSE_MIN_SPEED_M_S``). Turn rate: the slope
     of a speed-weighted line through the course angles of the window's velocities
     (unbiased for a steady turn, unlike the curvature of a position quadratic); its
     rate ``omega_dot`` from the curvature of a quadratic through them (``with_rates``;
@@ -659,11 +664,13 @@ def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_veloci
         v = vels[-1].copy()
     sp_series = np.hypot(vels[:, 0], vels[:, 1])
     sp = float(math.hypot(v[0], v[1]))
+    precise = not reported and precise_positions(rows, tc)
+    min_speed = PRECISE_MIN_SPEED_M_S if precise else COURSE_MIN_SPEED_M_S
     wmax = math.radians(max_turn_rate_deg_s)
     omega = omega_dot = a_long = omega_se = omega_recent = 0.0
     theta = math.atan2(v[1], v[0])
-    use = keep & (sp_series > 1.0)
-    if sp > 1.0 and use.sum() >= 4:
+    use = keep & (sp_series > min_speed)
+    if sp > min_speed and use.sum() >= 4:
         heading = unwrap(np.arctan2(vels[use, 1], vels[use, 0]))
         tu = tc[use]
         w = sp_series[use]
@@ -690,12 +697,12 @@ def estimate_kinematics(track: Track, window_s: float = 3.0, use_reported_veloci
             hc2 = weighted_polyfit(tu, heading, w2, 2)
             omega_dot = float(np.clip(2.0 * hc2[2], -0.2, 0.2))
         a_long = float(weighted_polyfit(tu, sp_series[use], np.ones(len(tu)), 1)[1])
-    if not reported and keep.sum() >= 5 and sp > 1.0:
+    if not reported and keep.sum() >= 5 and sp > min_speed:
         # No usable reported velocity: a turning arc through the positions (five parameters
         # where a quadratic has six, so a steadier end slope; a line's lags in a turn), over
         # the newest PRECISE_ARC_WINDOW_S only when the positions are precise.
         arc = keep
-        if precise_positions(rows, tc):
+        if precise:
             short = keep & (tc >= -PRECISE_ARC_WINDOW_S - 1e-9)
             arc = short if short.sum() >= 5 else keep
         p0[0:2], v[0:2], omega, _ = arc_fit(tc[arc], rows[arc, 1:3], omega, max_turn_rate=wmax)

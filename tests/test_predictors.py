@@ -527,3 +527,19 @@ def test_precise_positions_fit_the_newest_arc_only():
         assert not precise_positions(rows, rows[:, 0] - rows[-1, 0])
     lagging = estimate_kinematics(_braking_track(0.002, repaired_at=-3)[0], 2.0).v[:2]
     assert np.linalg.norm(lagging - v_true) > 1.5
+
+
+def test_precise_positions_define_a_slow_vehicles_turn():
+    """An indoor drone circling at 0.6 m/s (radius 1 m, 34°/s), positions only: with
+    millimetre positions its turn rate is measured; with GNSS-like noise the course of so
+    slow a vehicle is not trusted and the turn rate stays 0."""
+    w, r = 0.6, 1.0
+    for noise, expect in ((0.001, w), (0.3, 0.0)):
+        rng = np.random.default_rng(8)
+        track = Track(600)
+        for t in np.arange(0.0, 20.0 + 1e-9, 0.1):
+            row = np.full(len(COLUMNS), np.nan)
+            row[0], row[-1] = T0 + t, 0.0
+            row[1:4] = (r * math.cos(w * t) + rng.normal(0, noise), r * math.sin(w * t) + rng.normal(0, noise), 2.0)
+            track.append(row)
+        assert estimate_kinematics(track, 2.0).omega == pytest.approx(expect, abs=0.1), noise
