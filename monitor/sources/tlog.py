@@ -310,10 +310,8 @@ def local_as_global(messages: list[tuple[float, str, dict]]) -> list[tuple[float
     """A vehicle's messages with each LOCAL_POSITION_NED (x, y, z NED m, vx, vy, vz m/s) as
     GLOBAL_POSITION_INT fields about its GPS_GLOBAL_ORIGIN (the newest one before it, else
     the first one it sent, else ``LOCAL_ORIGIN``)."""
-    origins = [(m[0], m[2]) for m in messages if m[1] == "GPS_GLOBAL_ORIGIN"]
-    frame = LocalFrame(*LOCAL_ORIGIN)
-    if origins:
-        frame = _origin_frame(origins[0][1]) or frame
+    first = next((fields for _, name, fields in messages if name == "GPS_GLOBAL_ORIGIN"), None)
+    frame = (_origin_frame(first) if first else None) or LocalFrame(*LOCAL_ORIGIN)
     out = []
     for t, name, fields in messages:
         if name == "GPS_GLOBAL_ORIGIN":
