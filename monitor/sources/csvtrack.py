@@ -150,7 +150,7 @@ class _Layout:
             self.vel, self.vel_frame = {}, ""
         self.id = _find(names, _ID)
         units = {cleaned[i][1] for i in self.pos.values()} if self.frame in ("enu", "ned") else set()
-        self.length_scale = {"mm": 1e-3, "cm": 1e-2}.get(units.pop(), 1.0) if len(units) == 1 else 1.0
+        self.length_scale = _unit_scale(units.pop()) if len(units) == 1 else 1.0
 
     @property
     def usable(self) -> bool:
