@@ -92,7 +92,7 @@ class LogSource(Protocol):
 
         Counts what it skipped, by reason, into ``report``; raises ``LogFormatError``
         after yielding what was readable before any damage. A source may set
-        ``position_sigma_m`` (by its first sample; a float, or a dict by vehicle id): the
-        radial RMS error of its positions that the positions themselves cannot show, when
-        it is not a GNSS receiver's (``monitor.envelope.GNSS_SIGMA_M``); motion capture is 0.
+        ``position_sigma_m`` (by its first sample), a dict by vehicle id of the radial RMS
+        error of its positions that the positions themselves cannot show, where it is not a
+        GNSS receiver's (``monitor.envelope.GNSS_SIGMA_M``); motion capture is 0.
         """

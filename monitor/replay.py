@@ -58,8 +58,7 @@ def replay_file(path: str, store: HistoryStore, cfg: config_mod.Config, fences: 
             pipe = pipelines.get(vid)
             if pipe is None:
                 sigma = position_sigma_m if position_sigma_m is not None else getattr(
-                    source, "position_sigma_m", None)
-                sigma = sigma.get(vid) if isinstance(sigma, dict) else sigma
+                    source, "position_sigma_m", {}).get(vid)
                 pipe = pipelines[vid] = VehiclePipeline(vid, cfg, fences + per_vehicle.get(vid, []), sigma)
                 flights[vid] = store.open_flight(vid, f"replay:{source_name}:{Path(path).name}", sample.t_s)
             last_t[vid] = sample.t_s

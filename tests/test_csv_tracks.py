@@ -39,7 +39,7 @@ def test_a_motion_capture_track_in_ns_with_a_euroc_header(tmp_path):
     e, n, u = LocalFrame(*ORIGIN).to_enu(samples[-1].lat_deg, samples[-1].lon_deg, samples[-1].alt_m)
     assert (float(e), float(n), float(u)) == pytest.approx((4.0, -2.0, 1.5), abs=1e-3)
     assert all(math.isnan(s.vn_m_s) for s in samples) and all(math.isnan(s.yaw_rad) for s in samples)
-    assert source.position_sigma_m == 0.0  # not a GNSS receiver: no hidden bias floor
+    assert source.position_sigma_m == {1: 0.0}  # not a GNSS receiver: no hidden bias floor
 
 
 def test_geodetic_rows_of_two_vehicles_with_iso_times_and_ned_velocity(tmp_path):
@@ -53,7 +53,7 @@ def test_geodetic_rows_of_two_vehicles_with_iso_times_and_ned_velocity(tmp_path)
     path = tmp_path / "qgc-export.csv"
     path.write_text("\n".join(lines) + "\n")
     name, samples, report, source = _read(path)
-    assert name == "csv" and source.position_sigma_m is None
+    assert name == "csv" and source.position_sigma_m == {}
     assert {s.vehicle_id for s in samples} == {1, 2}
     assert report["bad_record"] == 1 and report["no_fix"] == 1
     first = next(s for s in samples if s.vehicle_id == 1)
@@ -150,7 +150,7 @@ def test_an_optitrack_motive_export_is_read_y_up_in_metres(tmp_path):
     path.write_text("\n".join(head + rows) + "\n")
     name, samples, report, source = _read(path)
     assert name == "csv" and len(samples) == 199 and report["bad_record"] == 1
-    assert source.position_sigma_m == 0.0
+    assert source.position_sigma_m == {1: 0.0}
     e, n, u = LocalFrame(*ORIGIN).to_enu(samples[-1].lat_deg, samples[-1].lon_deg, samples[-1].alt_m)
     assert (float(e), float(n), float(u)) == pytest.approx((0.02 * 199, 0.01 * 199, 1.5), abs=1e-3)
     # cut mid-row: what came before, then one line

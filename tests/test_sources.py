@@ -711,7 +711,7 @@ def test_ulog_without_gnss_uses_the_local_position(tmp_path, with_ref):
     source, report = ULogSource(), {}
     samples = list(source.read(path, report))
     assert len(samples) == 59 and report["invalid_local_position"] == 1 and report["local_position_only"] == 1
-    assert source.position_sigma_m == 0.0
+    assert source.position_sigma_m == {1: 0.0}
     origin = (52.0, 4.0, 10.0) if with_ref else LOCAL_ORIGIN
     e, n, u = LocalFrame(*origin).to_enu(samples[-1].lat_deg, samples[-1].lon_deg, samples[-1].alt_m)
     assert (float(e), float(n), float(u)) == pytest.approx((-0.02 * 59, 0.05 * 59, 1.5), abs=1e-3)

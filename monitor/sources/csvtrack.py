@@ -333,7 +333,9 @@ class CsvTrackSource:
     """``LogSource`` of CSV position tracks (entry point ``csv``)."""
 
     name = "csv"
-    position_sigma_m: float | None = None  # set by read: 0 for a local (motion capture) track
+
+    def __init__(self) -> None:
+        self.position_sigma_m: dict[int, float] = {}  # by vehicle (read): 0 for a local track
 
     @staticmethod
     def sniff(head: bytes) -> bool:
@@ -349,10 +351,10 @@ class CsvTrackSource:
     def read(self, path: str, report: dict[str, int]) -> Iterator[TelemetrySample]:
         path = os.fspath(path)
         rows, layout, damage = self._rows(path, report)
-        self.position_sigma_m = None if layout.frame == "geodetic" else 0.0
         per_vehicle: dict[int, list] = {}
         for vid, fields in rows:
             per_vehicle.setdefault(vid, []).append(fields)
+        self.position_sigma_m = {} if layout.frame == "geodetic" else dict.fromkeys(per_vehicle, 0.0)
         yield from merge(self._vehicle(vid, layout, np.array(v, dtype=float), report)
                          for vid, v in sorted(per_vehicle.items()))
         if damage:

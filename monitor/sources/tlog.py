@@ -243,7 +243,9 @@ class TlogSource:
     """``LogSource`` of ground-station ``.tlog`` files (entry point ``tlog``)."""
 
     name = "tlog"
-    position_sigma_m: dict[int, float] = {}  # by vehicle: 0 where only local positions were read
+
+    def __init__(self) -> None:
+        self.position_sigma_m: dict[int, float] = {}  # by vehicle: 0 where only local positions
 
     @staticmethod
     def sniff(head: bytes) -> bool:

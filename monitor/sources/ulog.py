@@ -155,7 +155,9 @@ class ULogSource:
     """``LogSource`` of PX4 ULog files (entry point ``ulog``)."""
 
     name = "ulog"
-    position_sigma_m: float | None = None  # 0 for a log with local positions only
+
+    def __init__(self) -> None:
+        self.position_sigma_m: dict[int, float] = {}  # by vehicle: 0 when only local positions
 
     @staticmethod
     def sniff(head: bytes) -> bool:
@@ -197,14 +199,14 @@ class ULogSource:
         vehicle_id = 1
         if status is not None and "system_id" in status and len(status["system_id"]):
             vehicle_id = int(np.median(status["system_id"])) or 1
-        self.position_sigma_m = None
+        self.position_sigma_m = {}
         if glob is None and gps is None:
             if local is None or not self._local_usable(local):
                 count(report, "no_position_topic")
                 return []
             # No GNSS at all (indoors, motion capture or vision): the EKF's local position.
             count(report, "local_position_only")
-            self.position_sigma_m = 0.0
+            self.position_sigma_m = {vehicle_id: 0.0}
         offset = utc_offset_s(gps, float(log.start_timestamp), report)
 
         # Positions, with their fix checks.
