@@ -289,7 +289,10 @@ class TlogSource:
         _count(report, "reboot", sum(reboots.values()))
         mav, mav_error = _parser()
         messages: dict[int, list[tuple[float, str, dict]]] = {}
+        with_global = {r.system_id for r in mine if r.name in GLOBAL_POSITION_MESSAGES}
         for r in mine:
+            if r.name in LOCAL_MESSAGES and r.system_id in with_global:
+                continue  # a GNSS vehicle's local frame is not read: not decoded either
             t, _piece = timebase.place((r.system_id, r.name), r.record_t, r.vehicle_t)
             try:
                 fields = mav.decode(bytearray(buf[r.start:r.end])).to_dict()
@@ -298,9 +301,7 @@ class TlogSource:
             messages.setdefault(r.system_id, []).append((t, r.name, fields))
         self.position_sigma_m = {}
         for vid, msgs in messages.items():
-            if any(name in GLOBAL_POSITION_MESSAGES for _, name, _ in msgs):
-                messages[vid] = [m for m in msgs if m[1] not in LOCAL_MESSAGES]
-            elif any(name == "LOCAL_POSITION_NED" for _, name, _ in msgs):
+            if vid not in with_global and any(name == "LOCAL_POSITION_NED" for _, name, _ in msgs):
                 messages[vid] = local_as_global(msgs)
                 self.position_sigma_m[vid] = 0.0
                 _count(report, "local_position_only")
