@@ -812,7 +812,7 @@ class CoordinatedTurnPredictor:
 
     name = "coordinated_turn"
 
-    def __init__(self, window_s: float = 3.0, min_speed_m_s: float = 1.0,
+    def __init__(self, window_s: float = 3.0, min_speed_m_s: float = COURSE_MIN_SPEED_M_S,
                  max_turn_rate_deg_s: float = MAX_TURN_RATE_DEG_S, use_reported_velocity: bool = True):
         self.window_s = window_s
         self.min_speed_m_s = min_speed_m_s
