@@ -57,6 +57,7 @@ async def _one_size(n: int, args: argparse.Namespace) -> dict:
 
     datagrams, positions_sent = _datagrams(n, args.duration, args.rate, args.seed)
     port = _free_port(socket.SOCK_DGRAM)
+    cfg = ServiceConfig(mavlink=(f"udpin://127.0.0.1:{port}",))
     loop = asyncio.get_running_loop()
     inboxes: dict[int, Inbox] = {}
     positions = [0]
@@ -73,12 +74,12 @@ async def _one_size(n: int, args: argparse.Namespace) -> dict:
 
     def on_system(system_id: int, _has_autopilot: bool = False) -> Inbox:
         if system_id not in inboxes:
-            inboxes[system_id] = Inbox(loop, 64)
+            inboxes[system_id] = Inbox(loop, cfg.queue_size)
             tasks.append(asyncio.create_task(consume(inboxes[system_id])))
         return inboxes[system_id]
 
     ingest_mod.mavsdk_callbacks_dropped = 0
-    ingest = MavlinkIngest(ServiceConfig(mavlink=(f"udpin://127.0.0.1:{port}",)), on_system)
+    ingest = MavlinkIngest(cfg, on_system)
     await ingest.start()
     stop = threading.Event()
     sender_tid: list[int] = []
