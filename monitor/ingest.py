@@ -369,6 +369,8 @@ class MavlinkIngest:
             clock = time.time
 
             def on_message(msg, _ud, offer=offer, clock=clock):
+                if not getattr(_callback_thread, "pinned", False):
+                    pin_thread_state()
                 offer((clock(), msg.component_id, msg.message_name, msg.fields_json))
 
             for name in MESSAGES:
@@ -382,6 +384,25 @@ class MavlinkIngest:
         out["unknown_system_ids"] = dict(sorted(self.unknown_ids.items()))
         out["conflicting_system_ids"] = {k: sorted(v) for k, v in self.conflicts.items()}
         return out
+
+
+#: Per thread state: ``pinned`` is set once ``pin_thread_state`` kept it (and lost with it).
+_callback_thread = threading.local()
+
+
+def pin_thread_state() -> None:
+    """Keep this foreign (MAVSDK) thread's Python thread state for its whole life.
+
+    ctypes runs a callback from a thread Python did not start under
+    ``PyGILState_Ensure``/``Release``; with no other reference, ``Release`` deletes the
+    thread state it made, so every callback allocated and freed one (its frame stack is
+    an ``mmap``, whose ``munmap`` interrupts every core to flush TLBs). One extra
+    ``Ensure``, never released, keeps it: later callbacks only take and drop the GIL."""
+    import ctypes
+
+    ctypes.pythonapi.PyGILState_Ensure.restype = ctypes.c_int
+    ctypes.pythonapi.PyGILState_Ensure()
+    _callback_thread.pinned = True
 
 
 class _NoTap:

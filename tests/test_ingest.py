@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import socket
+import threading
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
@@ -84,6 +85,41 @@ def test_passive_udp_receives_and_never_sends(udp_port):
     assert {"HEARTBEAT", "GLOBAL_POSITION_INT"} <= names
     fields = json.loads(next(f for _, _, n, f in items if n == "GLOBAL_POSITION_INT"))
     assert fields["lat"] > 473977000
+
+
+def test_mavsdk_callback_thread_keeps_its_python_thread_state(udp_port):
+    """Each MAVSDK callback used to run in a new Python thread state (ctypes made and
+    deleted one per call, with an mmap and munmap each): a thread-local set in one
+    callback must still be there in the next."""
+    tls, seen = threading.local(), {"calls": 0, "kept": 0, "threads": set()}
+
+    class Probe(Inbox):
+        def offer(self, item):
+            seen["calls"] += 1
+            seen["threads"].add(threading.get_ident())
+            seen["kept"] += getattr(tls, "mark", False)
+            tls.mark = True
+            super().offer(item)
+
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        ingest = MavlinkIngest(ServiceConfig(mavlink=(f"udpin://127.0.0.1:{udp_port}",)),
+                               lambda sid, _a: Probe(loop, 64))
+        await ingest.start()
+        try:
+            for k in range(40):
+                sender.sendto(burst(1, k), ("127.0.0.1", udp_port))
+                await asyncio.sleep(0.01)
+            await asyncio.sleep(0.3)
+        finally:
+            await ingest.stop()
+
+    asyncio.run(main())
+    assert seen["calls"] >= 40
+    assert threading.get_ident() not in seen["threads"]  # MAVSDK's own thread(s)
+    assert seen["kept"] == seen["calls"] - len(seen["threads"])
 
 
 def test_allow_list_and_unknown_id_burst():
