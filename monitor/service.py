@@ -19,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures
+import gc
 import json
 import logging
 import signal
@@ -125,6 +126,11 @@ class Service:
                     pass
             await self.ingest.start()
             watchdog = asyncio.create_task(self._watchdog())
+            # What lives as long as the service (modules, models, sessions) goes to the
+            # permanent generation, where the collector never walks it: a full collection
+            # stalled every vehicle's updates for 50-80 ms (the p99 at ten vehicles).
+            gc.collect()
+            gc.freeze()
             self.started.set()
             log.info("uavmon running: mavlink %s, zenoh %s %s, db %s", list(self.cfg.service.mavlink),
                      self.cfg.zenoh.mode, list(self.cfg.zenoh.listen) or list(self.cfg.zenoh.connect),
@@ -166,6 +172,7 @@ class Service:
         v.is_vehicle = True
         fences = self.fences + self.fences_per_vehicle.get(v.system_id, [])
         v.pipeline = VehiclePipeline(v.system_id, self.cfg, fences)
+        gc.freeze()  # its models and buffers live as long as the vehicle: see run()
         if self.writer:
             v.flight_id = self.writer.open_flight(v.system_id, "live", t_s)
             self.flights[v.system_id] = v.flight_id
@@ -309,4 +316,6 @@ class Service:
             "per_vehicle": {k: self._summary(v) for k, v in self.vehicles.items()},
             "store": {"dropped": getattr(self.writer, "dropped", 0),
                       "errors": getattr(self.writer, "errors", 0)} if self.writer else {},
+            "gc": {"frozen_objects": gc.get_freeze_count(),
+                   "full_collections": gc.get_stats()[2]["collections"]},
         }

@@ -131,6 +131,7 @@ def test_three_vehicles_end_to_end(tmp_path, udp_port):
     assert con.execute("SELECT count(*) FROM flights").fetchone()[0] == 3
     assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     figures = json.loads(report.read_text())
+    assert figures["gc"]["frozen_objects"] > 10_000  # long-lived objects out of the collector's way
     print(f"\nreceipt-to-publish latency p50 {figures['latency_p50_ms']:.2f} ms, "
           f"p99 {figures['latency_p99_ms']:.2f} ms over {figures['processed']} updates; "
           f"SIGTERM to exit {took:.2f} s")
