@@ -40,6 +40,7 @@ COMMANDS: dict[str, tuple[str, str] | dict[str, tuple[str, str]]] = {
         "geofence": ("monitor.bench.geofence", "cost of the fence checks of one update"),
         "ingest": ("monitor.bench.ingest", "MAVLink ingest alone (MAVSDK) under a simulated fleet"),
         "service": ("monitor.bench.service", "whole service under a simulated fleet (1-200 vehicles)"),
+        "jitter": ("monitor.bench.jitter", "how long this machine stops a busy process (latency floor)"),
     },
 }
 

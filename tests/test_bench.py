@@ -1,4 +1,4 @@
-"""``uavmon bench ingest`` runs the real ingest (MAVSDK on loopback) and writes its table."""
+"""`uavmon bench ingest` (the real ingest: MAVSDK on loopback) and `uavmon bench jitter` write their tables."""
 
 from __future__ import annotations
 
@@ -23,3 +23,15 @@ def test_bench_ingest_writes_a_row_per_fleet_size(tmp_path):
         assert row["served"] == row["vehicles"]
         assert row["position_updates_delivered_per_s"] > 0.5 * row["position_updates_sent_per_s"]
         assert row["mavsdk_callback_drops"] == 0 and row["inbox_drops"] == 0 and row["cpu_cores"] > 0
+
+
+def test_bench_jitter_counts_the_gaps_of_busy_processes(tmp_path):
+    out = tmp_path / "jitter.json"
+    r = subprocess.run([sys.executable, "-m", "monitor.cli", "bench", "jitter", "--processes", "1", "2",
+                        "--duration", "0.5", "--out", str(out)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    rows = json.loads(out.read_text())["rows"]
+    assert [row["processes"] for row in rows] == [1, 2]
+    for row in rows:
+        assert 0.0 <= row["stopped_share"] < 1.0 and row["longest_gap_ms"] >= 0.0
+        assert row["gaps_over_5_ms_per_min"] >= row["gaps_over_20_ms_per_min"] >= row["gaps_over_50_ms_per_min"]
