@@ -136,18 +136,24 @@ def along_track_m(taus: np.ndarray, speed: float, a_long: float) -> np.ndarray:
 
 
 def fit_circle(points: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """Algebraic (Kåsa) least-squares circle through (N, 2) points: centre, radius, RMS."""
+    """Algebraic (Kåsa) least-squares circle through (N, 2) points: centre, radius, RMS.
+
+    About the points' mean, ``u² + v² ≈ a u + b v + c`` has normal equations whose ``c``
+    row decouples (Σu = Σv = 0): a 2×2 solve, ``c`` the mean of ``u² + v²``."""
     x, y = points[:, 0], points[:, 1]
-    mx, my = x.mean(), y.mean()
+    mx, my = float(x.sum()) / len(x), float(y.sum()) / len(y)
     u, v = x - mx, y - my
-    a = np.stack([u, v, np.ones_like(u)], axis=1)
     b = u * u + v * v
-    sol, *_ = np.linalg.lstsq(a, b, rcond=None)
-    cx, cy = sol[0] / 2.0, sol[1] / 2.0
-    r = math.sqrt(max(sol[2] + cx * cx + cy * cy, 0.0))
-    centre = np.array([cx + mx, cy + my])
-    resid = float(np.sqrt(np.mean((np.hypot(x - centre[0], y - centre[1]) - r) ** 2)))
-    return centre, r, resid
+    suu, suv, svv = float(u @ u), float(u @ v), float(v @ v)
+    sub, svb = float(u @ b), float(v @ b)
+    det = suu * svv - suv * suv
+    if not det > 1e-12 * max(suu * svv, 1e-300):  # collinear (or one) point(s): no circle
+        return np.array([mx, my]), math.inf, math.inf
+    cx = 0.5 * (svv * sub - suv * svb) / det
+    cy = 0.5 * (suu * svb - suv * sub) / det
+    r = math.sqrt(max(float(b.mean()) + cx * cx + cy * cy, 0.0))
+    d = np.hypot(u - cx, v - cy) - r
+    return np.array([cx + mx, cy + my]), r, math.sqrt(float(d @ d) / len(d))
 
 
 def fade_integral(taus: np.ndarray, fade_s: float) -> np.ndarray:
@@ -190,9 +196,19 @@ def speed_by_course(speeds: np.ndarray, courses: np.ndarray) -> np.ndarray:
     order in wind/airspeed the ground speed is the airspeed plus the wind component along
     the course, so (b, c) estimate the wind (east, north) and a the airspeed. Needs the
     courses to cover a good part of a revolution; returns (a, b, c)."""
-    a = np.stack([np.ones_like(courses), np.cos(courses), np.sin(courses)], axis=1)
-    coef, *_ = np.linalg.lstsq(a, speeds, rcond=None)
-    return coef
+    c, s = np.cos(courses), np.sin(courses)
+    # The 3×3 normal equations by Cramer's rule (np.linalg.solve costs more than the sums).
+    n, sc, ss = float(len(c)), float(c.sum()), float(s.sum())
+    scc, scs, sss = float(c @ c), float(c @ s), float(s @ s)
+    y0, y1, y2 = float(speeds.sum()), float(speeds @ c), float(speeds @ s)
+    m00, m01, m02 = scc * sss - scs * scs, sc * sss - scs * ss, sc * scs - scc * ss
+    det = n * m00 - sc * m01 + ss * m02
+    if not abs(det) > 1e-12 * n ** 3:  # all on one course: no wind to see
+        return np.array([y0 / max(n, 1.0), 0.0, 0.0])
+    a = (y0 * m00 - sc * (y1 * sss - scs * y2) + ss * (y1 * scs - scc * y2)) / det
+    b = (n * (y1 * sss - scs * y2) - y0 * m01 + ss * (sc * y2 - y1 * ss)) / det
+    cc = (n * (scc * y2 - y1 * scs) - sc * (sc * y2 - y1 * ss) + y0 * m02) / det
+    return np.array([a, b, cc])
 
 
 def orbit_path(track: Track, k: Kinematics, taus: np.ndarray, min_turn_rad: float,

@@ -1,4 +1,4 @@
-"""`uavmon bench ingest` (the real ingest: MAVSDK on loopback) and `uavmon bench jitter` write their tables."""
+"""The benchmark commands run and print or write their tables (`bench ingest` with the real MAVSDK on loopback)."""
 
 from __future__ import annotations
 
@@ -35,3 +35,13 @@ def test_bench_jitter_counts_the_gaps_of_busy_processes(tmp_path):
     for row in rows:
         assert 0.0 <= row["stopped_share"] < 1.0 and row["longest_gap_ms"] >= 0.0
         assert row["gaps_over_5_ms_per_min"] >= row["gaps_over_20_ms_per_min"] >= row["gaps_over_50_ms_per_min"]
+
+
+def test_bench_predictor_repeats_the_flight_and_reports_the_fastest_pass():
+    r = subprocess.run([sys.executable, "-m", "monitor.cli", "bench", "predictor", "--duration", "20",
+                        "--repeat", "2"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "2 pass(es)" in r.stdout and "fastest pass" in r.stdout
+    name, updates, mean, median, p99, best_mean, best_p99 = r.stdout.strip().splitlines()[-1].split()
+    assert name == "default" and int(updates) > 100
+    assert 0 < float(best_mean) <= float(mean) and 0 < float(best_p99) <= float(p99)

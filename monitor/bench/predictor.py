@@ -5,8 +5,11 @@ fixed-wing) run through the service's preprocessing and classifier (``VehiclePip
 At every update the predictor under test (``--predictor``, default ``default``) is asked
 for the 20 horizons 0.5 … 10 s on the pipeline's track, and the envelope computes the
 calibrated radii and the circle normals: the same three calls the pipeline makes. Out:
-wall time per update of those calls, mean / median / p99 in µs (``--all``: every
-predictor variant of ``uavmon evaluate prediction``).
+wall time per update of those calls, mean / median / p99 in µs over ``--repeat`` passes of
+the same flight (``--all``: every predictor variant of ``uavmon evaluate prediction``), and
+the mean and p99 of each update's fastest pass: the passes compute the same numbers, so
+that column leaves out what the machine, not the code, added to a call (preemption; on a
+VM, stolen time: see ``uavmon bench jitter``).
 
 A benchmark, not a test: it prints figures and never fails on them (target ≤ 1 ms).
 """
@@ -27,6 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=120.0, help="simulated seconds (default 120)")
     p.add_argument("--type", default="fixed_wing", choices=["multicopter", "fixed_wing"])
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--repeat", type=int, default=3, metavar="N", help="passes of the flight (default 3)")
 
 
 def _measure(samples, factory, envelope_name: str, cfg) -> np.ndarray:
@@ -64,8 +68,8 @@ def run(args: argparse.Namespace) -> int:
     from monitor.evaluate_prediction import VARIANTS
     from monitor.sim import SimSpec, simulate
 
-    if not 1.0 <= args.rate <= 10.0 or args.duration < 20:
-        raise ConfigError("--rate must be 1..10 Hz and --duration >= 20 s")
+    if not 1.0 <= args.rate <= 10.0 or args.duration < 20 or args.repeat < 1:
+        raise ConfigError("--rate must be 1..10 Hz, --duration >= 20 s and --repeat >= 1")
     messages, _ = simulate(SimSpec(vehicles=1, seed=args.seed, duration_s=args.duration, rate_hz=args.rate,
                                    vehicle_types=(args.type,)))
     samples = list(samples_from_mavlink(messages))
@@ -76,12 +80,15 @@ def run(args: argparse.Namespace) -> int:
         registry.load("uavmon.predictors", args.predictor)  # ConfigError for an unknown name
         cases = [(args.predictor, args.predictor, {})]
     print(f"{len(samples)} samples, {args.rate:g} Hz {args.type}, 20 horizons (0.5 … 10 s), "
-          f"predict + envelope radii + normals per update:")
-    print(f"{'predictor':<22}{'updates':>8}{'mean µs':>10}{'median':>9}{'p99':>9}")
+          f"predict + envelope radii + normals per update, {args.repeat} pass(es):")
+    print(f"{'predictor':<22}{'updates':>8}{'mean µs':>10}{'median':>9}{'p99':>9}"
+          f"{'fastest pass: mean':>20}{'p99':>7}")
     for name, ep, opts in cases:
         factory = (lambda ep=ep, opts=opts: registry.create("uavmon.predictors", ep, dict(opts)))
         probe = factory()
         env_name = name if name in VARIANTS else getattr(probe, "name", name)
-        us = _measure(samples, factory, env_name, cfg)
-        print(f"{name:<22}{len(us):8d}{us.mean():10.0f}{np.median(us):9.0f}{np.percentile(us, 99):9.0f}")
+        us = np.stack([_measure(samples, factory, env_name, cfg) for _ in range(args.repeat)])
+        best = us.min(axis=0)
+        print(f"{name:<22}{us.shape[1]:8d}{us.mean():10.0f}{np.median(us):9.0f}{np.percentile(us, 99):9.0f}"
+              f"{best.mean():20.0f}{np.percentile(best, 99):7.0f}")
     return 0
