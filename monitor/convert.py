@@ -13,6 +13,10 @@ position is kept.
 
 Position comes from GLOBAL_POSITION_INT; GPS_RAW_INT stands in only while a vehicle
 sends no GLOBAL_POSITION_INT (``RAW_GPS_FALLBACK_S``), as some telemetry radios strip it.
+A vehicle with neither (indoors: motion capture, vision) is read from LOCAL_POSITION_NED
+(x, y, z NED m about its GPS_GLOBAL_ORIGIN, else about ``LOCAL_ORIGIN``; counted as
+``local_position``), under the same fallback rule; one that had a global position and lost
+it falls back to its local one only about the origin it sent.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import math
 from dataclasses import dataclass, field
 
 from .errors import TelemetryRejected
+from .geo import LocalFrame
 from .messages import NAN, TelemetrySample
 
 RAW_GPS_FALLBACK_S = 3.0
@@ -30,11 +35,17 @@ PRESSURE_RANGE_HPA = (100.0, 1200.0)
 MAX_GYRO_RAD_S = 35.0
 MAX_ACC_M_S2 = 160.0
 
-#: Messages this converter reads; the ingest subscribes to these only.
+#: Messages this converter reads; the ingest subscribes to these for every vehicle, and to
+#: ``LOCAL_MESSAGES`` only for one that sends no global position (they cost a callback each).
 MESSAGES = (
     "HEARTBEAT", "GLOBAL_POSITION_INT", "GPS_RAW_INT", "ATTITUDE", "SCALED_PRESSURE",
-    "SCALED_IMU", "HIGHRES_IMU", "VFR_HUD",
+    "SCALED_IMU", "HIGHRES_IMU", "VFR_HUD", "GPS_GLOBAL_ORIGIN",
 )
+LOCAL_MESSAGES = ("LOCAL_POSITION_NED",)
+#: Where positions in a local frame with no known origin are placed (latitude, longitude,
+#: AMSL altitude): PX4's default SITL home. Only shapes and times matter to the pipeline.
+LOCAL_ORIGIN = (47.397742, 8.545594, 488.0)
+MAX_LOCAL_M = 100_000.0
 
 
 def _num(fields: dict, key: str, scale: float = 1.0) -> float:
@@ -65,17 +76,39 @@ class TelemetryFuser:
     gyro: tuple[float, float, float] = (NAN, NAN, NAN)
     acc: tuple[float, float, float] = (NAN, NAN, NAN)
     last_gpi_t_s: float = -math.inf
+    last_global_t_s: float = -math.inf  # of the newest GLOBAL_POSITION_INT or GPS fix
+    origin: LocalFrame | None = None  # from GPS_GLOBAL_ORIGIN
     counts: dict[str, int] = field(default_factory=dict)
 
     def update(self, name: str, fields: dict, t_s: float) -> TelemetrySample | None:
         """Fold one message in; return a sample when it carries a position."""
         if name == "GLOBAL_POSITION_INT":
             self.last_gpi_t_s = t_s
-            return self._global_position(fields, t_s)
+            sample = self._global_position(fields, t_s)
+            self.last_global_t_s = t_s
+            return sample
         if name == "GPS_RAW_INT":
             if t_s - self.last_gpi_t_s < RAW_GPS_FALLBACK_S:
                 return None
-            return self._raw_gps(fields, t_s)
+            sample = self._raw_gps(fields, t_s)
+            self.last_global_t_s = t_s
+            return sample
+        if name == "LOCAL_POSITION_NED":
+            if t_s - self.last_global_t_s < RAW_GPS_FALLBACK_S:
+                return None
+            if self.origin is None and self.last_global_t_s > -math.inf:
+                # A GNSS vehicle that lost its fix: without its origin the local frame
+                # would land at LOCAL_ORIGIN, far from where it flies (and its fences).
+                raise TelemetryRejected("local_without_origin", "no GPS_GLOBAL_ORIGIN")
+            return self._local_position(fields, t_s)
+        if name == "GPS_GLOBAL_ORIGIN":
+            lat = _checked("latitude", _num(fields, "latitude", 1e-7), -90.0, 90.0)
+            lon = _checked("longitude", _num(fields, "longitude", 1e-7), -180.0, 180.0)
+            alt = _checked("altitude", _num(fields, "altitude", 1e-3), *ALT_RANGE_M)
+            if lat == 0 and lon == 0:
+                raise TelemetryRejected("no_fix", "origin lat = lon = 0")
+            self.origin = LocalFrame(lat, lon, alt)
+            return None
         if name == "ATTITUDE":
             roll = _checked("roll", _num(fields, "roll"), -math.pi - 0.01, math.pi + 0.01)
             pitch = _checked("pitch", _num(fields, "pitch"), -math.pi - 0.01, math.pi + 0.01)
@@ -155,6 +188,15 @@ class TelemetryFuser:
         boot = _num(fields, "time_boot_ms", 1e-3) if "time_boot_ms" in fields else NAN
         return self._sample(t_s, lat, lon, alt, vn, ve, vd, boot)
 
+    def _local_position(self, fields: dict, t_s: float) -> TelemetrySample:
+        north, east, down = (_checked(k, _num(fields, k), -MAX_LOCAL_M, MAX_LOCAL_M) for k in ("x", "y", "z"))
+        frame = self.origin or _default_origin()
+        lat, lon, alt = frame.point_to_geodetic(east, north, -down)
+        vn, ve, vd = self._velocity(fields, ("vx", "vy", "vz"), 1.0)
+        boot = _num(fields, "time_boot_ms", 1e-3) if "time_boot_ms" in fields else NAN
+        self._count("local_position")
+        return self._sample(t_s, lat, lon, alt, vn, ve, vd, boot)
+
     def _raw_gps(self, fields: dict, t_s: float) -> TelemetrySample:
         if "fix_type" in fields and _num(fields, "fix_type") < 3:
             raise TelemetryRejected("no_fix", f"fix_type={fields['fix_type']}")
@@ -170,6 +212,15 @@ class TelemetryFuser:
                 vn, ve = speed * math.cos(course), speed * math.sin(course)
         boot = _num(fields, "time_usec", 1e-6) if "time_usec" in fields else NAN
         return self._sample(t_s, lat, lon, alt, vn, ve, NAN, boot)
+
+
+_DEFAULT_ORIGIN: list[LocalFrame] = []
+
+
+def _default_origin() -> LocalFrame:
+    if not _DEFAULT_ORIGIN:
+        _DEFAULT_ORIGIN.append(LocalFrame(*LOCAL_ORIGIN))
+    return _DEFAULT_ORIGIN[0]
 
 
 def samples_from_mavlink(stream, counts: dict[str, int] | None = None):
@@ -190,7 +241,7 @@ def samples_from_mavlink(stream, counts: dict[str, int] | None = None):
             continue
         for msg in msgs:
             name = msg.get_type()
-            if name not in MESSAGES or msg.get_srcComponent() != 1:
+            if (name not in MESSAGES and name not in LOCAL_MESSAGES) or msg.get_srcComponent() != 1:
                 continue
             sid = msg.get_srcSystem()
             fuser = fusers.get(sid)

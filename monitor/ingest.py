@@ -36,7 +36,7 @@ from typing import Callable
 from urllib.parse import urlparse
 
 from .config import ServiceConfig
-from .convert import MESSAGES
+from .convert import LOCAL_MESSAGES, MESSAGES
 from .errors import ConfigError, ServiceError
 from .frames import crc_ok, split_frames
 
@@ -133,6 +133,7 @@ class MavlinkIngest:
         self._tracked: set[int] = set()
         self._owner: dict[int, tuple[str, float]] = {}
         self._taps: dict[int, tuple] = {}
+        self._local_taps: set[int] = set()
         self._sockets: list[socket.socket] = []
         self._threads: list[threading.Thread] = []
         self._threads_stop = threading.Event()
@@ -277,7 +278,7 @@ class MavlinkIngest:
         if self.mavsdk is not None:
             from mavsdk import log_unsubscribe
 
-            for system, tap in self._taps.values():
+            for system, tap, _cb in self._taps.values():
                 tap.destroy()
             self._taps.clear()
             self.mavsdk.destroy()
@@ -362,7 +363,7 @@ class MavlinkIngest:
             # service whether that was an autopilot, so its first second is not lost.
             inbox = self._on_system(sid, system.has_autopilot())
             if inbox is None:
-                self._taps[sid] = (system, _NoTap())
+                self._taps[sid] = (system, _NoTap(), None)
                 continue
             tap = MavlinkDirect(system)
             offer = inbox.offer
@@ -375,12 +376,24 @@ class MavlinkIngest:
 
             for name in MESSAGES:
                 tap.subscribe_message(name, on_message)
-            self._taps[sid] = (system, tap)
+            self._taps[sid] = (system, tap, on_message)
+
+    def subscribe_local(self, system_id: int) -> bool:
+        """Also deliver ``LOCAL_MESSAGES`` of ``system_id`` (a vehicle without a global
+        position); whether that subscribed now. Event loop thread, like ``_scan_systems``."""
+        entry = self._taps.get(system_id)
+        if entry is None or entry[2] is None or system_id in self._local_taps:
+            return False
+        for name in LOCAL_MESSAGES:
+            entry[1].subscribe_message(name, entry[2])
+        self._local_taps.add(system_id)
+        return True
 
     def report(self) -> dict:
         out = dict(self.stats)
         out["mavsdk_callbacks_dropped"] = mavsdk_callbacks_dropped
         out["tracked_system_ids"] = len(self._tracked)
+        out["local_position_taps"] = sorted(self._local_taps)
         out["unknown_system_ids"] = dict(sorted(self.unknown_ids.items()))
         out["conflicting_system_ids"] = {k: sorted(v) for k, v in self.conflicts.items()}
         return out

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from . import registry
 from .bus import Bus
 from .config import Config
-from .convert import TelemetryFuser
+from .convert import RAW_GPS_FALLBACK_S, TelemetryFuser
 from .errors import MonitorError, TelemetryRejected
 from .ingest import Inbox, MavlinkIngest
 from .messages import VehicleStatus, encode
@@ -68,6 +68,8 @@ class Vehicle:
     is_vehicle: bool | None = None  # None until its autopilot's HEARTBEAT arrives
     online: bool = False
     last_seen_s: float = 0.0
+    discovered_s: float = 0.0  # when its autopilot's HEARTBEAT made it a vehicle
+    local_position: bool = False  # its LOCAL_POSITION_NED is delivered too (no global position)
     counts: collections.Counter = field(default_factory=collections.Counter)
     task: asyncio.Task | None = None
 
@@ -170,6 +172,7 @@ class Service:
 
     def _become_vehicle(self, v: Vehicle, t_s: float) -> None:
         v.is_vehicle = True
+        v.discovered_s = t_s
         fences = self.fences + self.fences_per_vehicle.get(v.system_id, [])
         v.pipeline = VehiclePipeline(v.system_id, self.cfg, fences)
         gc.freeze()  # its models and buffers live as long as the vehicle: see run()
@@ -289,6 +292,12 @@ class Service:
             for v in list(self.vehicles.values()):
                 if not v.is_vehicle or not v.last_seen_s:
                     continue  # discovered, nothing handled yet: neither online nor lost
+                if (not v.local_position and now - v.discovered_s > RAW_GPS_FALLBACK_S
+                        and now - v.fuser.last_global_t_s > RAW_GPS_FALLBACK_S
+                        and self.ingest.subscribe_local(v.system_id)):
+                    v.local_position = True
+                    log.info("vehicle %d sends no global position: reading its LOCAL_POSITION_NED too",
+                             v.system_id)
                 # Liveness from the inbox too: a busy pipeline must not make a vehicle "lost".
                 seen = max(v.last_seen_s, v.inbox.last_offer_s)
                 if v.online and now - seen > timeout:

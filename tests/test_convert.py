@@ -3,7 +3,7 @@ import math
 import pytest
 from hypothesis import given, strategies as st
 
-from monitor.convert import TelemetryFuser
+from monitor.convert import LOCAL_ORIGIN, TelemetryFuser
 from monitor.errors import TelemetryRejected
 
 GPI = dict(time_boot_ms=1500, lat=473977420, lon=85455940, alt=500000, relative_alt=12000,
@@ -54,11 +54,47 @@ def test_raw_gps_stands_in_only_without_global_position():
         TelemetryFuser(1).update("GPS_RAW_INT", {**raw, "fix_type": 1}, 0.0)
 
 
-@given(st.dictionaries(st.sampled_from(list(GPI) + ["roll", "pitch", "yaw", "press_abs"]),
+LPN = dict(time_boot_ms=2000, x=10.0, y=-5.0, z=-3.0, vx=1.0, vy=0.5, vz=-0.2)
+ORIGIN = dict(latitude=-353632610, longitude=1491652300, altitude=584000)
+
+
+def test_local_position_about_its_origin_when_no_global_position():
+    f = TelemetryFuser(3)
+    s = f.update("LOCAL_POSITION_NED", LPN, 1.0)  # no origin yet: the default one
+    assert s.lat_deg == pytest.approx(LOCAL_ORIGIN[0] + 10.0 / 111_200, abs=1e-5)
+    assert s.alt_m == pytest.approx(LOCAL_ORIGIN[2] + 3.0)
+    assert f.update("GPS_GLOBAL_ORIGIN", ORIGIN, 1.05) is None
+    s = f.update("LOCAL_POSITION_NED", LPN, 1.1)
+    assert s.lat_deg == pytest.approx(-35.363261 + 10.0 / 110_900, abs=1e-5)
+    assert s.lon_deg == pytest.approx(149.16523 - 5.0 / 90_800, abs=1e-5)
+    assert s.alt_m == pytest.approx(587.0)
+    assert (s.vn_m_s, s.ve_m_s, s.vd_m_s) == (1.0, 0.5, -0.2) and s.time_boot_s == 2.0
+    assert f.counts == {"local_position": 2}
+    f.update("GLOBAL_POSITION_INT", GPI, 2.0)  # a global position wins while it comes
+    assert f.update("LOCAL_POSITION_NED", LPN, 2.1) is None
+    assert f.update("LOCAL_POSITION_NED", LPN, 5.5) is not None  # and it stopped 3.5 s ago
+
+
+def test_lost_fix_falls_back_to_local_only_about_a_known_origin():
+    f = TelemetryFuser(3)
+    f.update("GLOBAL_POSITION_INT", GPI, 1.0)
+    with pytest.raises(TelemetryRejected) as e:
+        f.update("LOCAL_POSITION_NED", LPN, 5.0)
+    assert e.value.reason == "local_without_origin"
+    for bad, reason in [({**LPN, "x": 2e6}, "out_of_range"), ({**LPN, "z": float("nan")}, "non_finite")]:
+        with pytest.raises(TelemetryRejected) as e:
+            TelemetryFuser(4).update("LOCAL_POSITION_NED", bad, 1.0)
+        assert e.value.reason == reason
+    with pytest.raises(TelemetryRejected):
+        TelemetryFuser(4).update("GPS_GLOBAL_ORIGIN", {**ORIGIN, "latitude": 10**10}, 1.0)
+
+
+@given(st.dictionaries(st.sampled_from(list(GPI) + ["roll", "pitch", "yaw", "press_abs", "x", "y", "z",
+                                                   "latitude", "longitude", "altitude"]),
                        st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(),
                                  st.text(max_size=3), st.none()), max_size=12),
        st.sampled_from(["GLOBAL_POSITION_INT", "ATTITUDE", "SCALED_PRESSURE", "GPS_RAW_INT",
-                        "SCALED_IMU", "HIGHRES_IMU", "VFR_HUD"]))
+                        "SCALED_IMU", "HIGHRES_IMU", "VFR_HUD", "LOCAL_POSITION_NED", "GPS_GLOBAL_ORIGIN"]))
 def test_fuzz_only_rejects_never_crashes(fields, name):
     f = TelemetryFuser(1)
     try:

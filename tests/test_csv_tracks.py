@@ -14,7 +14,7 @@ from monitor.envelope import GNSS_SIGMA_M
 from monitor.errors import LogFormatError
 from monitor.geo import LocalFrame
 from monitor.sources import open_log
-from monitor.sources.fuse import LOCAL_ORIGIN as ORIGIN
+from monitor.convert import LOCAL_ORIGIN as ORIGIN
 from monitor.sources.fuse import FALLBACK_EPOCH_S
 from monitor.store import HistoryStore
 

@@ -155,3 +155,50 @@ def test_bad_fields_are_rejected_counted_and_service_keeps_serving(tmp_path, udp
     rejected = sum(n for counts in per_vehicle.values() for k, n in counts.items()
                    if k in ("non_finite", "out_of_range", "bad_field"))
     assert rejected > 0, per_vehicle
+
+
+def test_vehicle_without_global_position_is_read_from_its_local_one(tmp_path, udp_port):
+    """An indoor vehicle (motion capture: LOCAL_POSITION_NED about a GPS_GLOBAL_ORIGIN, no
+    GLOBAL_POSITION_INT) beside a GNSS one: both are predicted, and only the indoor one
+    costs the extra subscription."""
+    import math
+    import socket
+
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    zport, report = free_port(2), tmp_path / "report.json"
+    proc = start_service(udp_port, zport, str(tmp_path / "local.db"), "--report", str(report))
+    session = wait_listening(proc, zport)
+    got = Collector()
+    sub = session.declare_subscriber("uavmon/vehicle/*/prediction", got)
+    time.sleep(0.5)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+    class Out:
+        def write(self, data):
+            sock.sendto(data, ("127.0.0.1", udp_port))
+
+    indoor = mavlink2.MAVLink(Out(), srcSystem=21, srcComponent=1)
+    outdoor = mavlink2.MAVLink(Out(), srcSystem=22, srcComponent=1)
+    for k in range(140):  # 14 s at 10 Hz: a 10 m circle at 2 m/s, 1.5 m up
+        t, w = k / 10, 0.2
+        if k == 5:  # once, after its first heartbeat made it a vehicle
+            indoor.gps_global_origin_send(-353632610, 1491652300, 584000)
+        if k % 10 == 0:
+            for m in (indoor, outdoor):
+                m.heartbeat_send(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4, 0, 0, 4)
+        indoor.attitude_send(100 * k, 0.05, 0.0, w * t, 0.0, 0.0, w)
+        indoor.local_position_ned_send(100 * k, 10 * math.cos(w * t), 10 * math.sin(w * t), -1.5,
+                                       -2 * math.sin(w * t), 2 * math.cos(w * t), 0.0)
+        outdoor.global_position_int_send(100 * k, 473977420 + 9 * k, 85455940, 520000, 20000, 100, 0, 0, 9000)
+        time.sleep(0.1)
+    code, _, out = stop_service(proc)
+    sub.undeclare(), session.close()
+    assert code == 0, out
+    preds = got.of("prediction")
+    assert {p["vehicle_id"] for p in preds} == {21, 22}
+    lat = [p["lat_deg"][0] for p in preds if p["vehicle_id"] == 21]
+    assert all(abs(x - (-35.36326)) < 2e-4 for x in lat)  # within 20 m of the origin it sent
+    figures = json.loads(report.read_text())
+    assert figures["ingest"]["local_position_taps"] == [21]
+    assert figures["per_vehicle"]["21"]["local_position"] > 50

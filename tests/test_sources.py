@@ -697,7 +697,7 @@ def test_ulog_without_gnss_uses_the_local_position(tmp_path, with_ref):
     vehicle_local_position: its positions, about the EKF's reference point or the
     documented origin, with no receiver-bias floor."""
     from monitor.geo import LocalFrame
-    from monitor.sources.fuse import LOCAL_ORIGIN
+    from monitor.convert import LOCAL_ORIGIN
     from monitor.sources.ulog import ULogSource
 
     w = ULogWriter()

@@ -22,7 +22,7 @@ geodetic    ``lat``/``latitude``, ``lon``/``lng``/``longitude`` (degrees; ``lat_
 local       ``x``, ``y``, ``z`` (or ``tx``…, ``px``…): east, north, up metres (motion
             capture with z up; ``[mm]`` or ``[cm]`` after the names scale), or
             ``n``/``north``, ``e``/``east``, ``d``/``down`` (NED). A local track is placed
-            at ``fuse.LOCAL_ORIGIN``.
+            at ``convert.LOCAL_ORIGIN``.
 velocity    optional, in the position's frame: ``vx vy vz`` (local ENU), ``vn ve vd``
             (NED or geodetic), m/s. Without it, velocity is estimated from the positions.
 vehicle     optional: ``sysid``, ``system_id``, ``vehicle_id``, ``id``, ``body``,
@@ -62,10 +62,11 @@ from typing import Iterator
 
 import numpy as np
 
+from ..convert import LOCAL_ORIGIN
 from ..errors import LogFormatError
 from ..geo import LocalFrame
 from ..messages import TelemetrySample
-from .fuse import FALLBACK_EPOCH_S, LOCAL_ORIGIN, build_messages, count, fuse
+from .fuse import FALLBACK_EPOCH_S, build_messages, count, fuse
 from .tidy import merge, tidy
 
 UNIX_S_MIN = FALLBACK_EPOCH_S  # 2000-01-01: a time at or past this is UNIX time

@@ -20,9 +20,6 @@ from ..messages import TelemetrySample
 
 #: Where a log without UNIX time places its clock's zero: 2000-01-01T00:00:00Z.
 FALLBACK_EPOCH_S = 946_684_800.0
-#: Where positions in a local frame with no known origin are placed (latitude, longitude,
-#: AMSL altitude): PX4's default SITL home. Only shapes and times matter to the pipeline.
-LOCAL_ORIGIN = (47.397742, 8.545594, 488.0)
 
 def count(report: dict[str, int], reason: str, n: int = 1) -> None:
     if n:

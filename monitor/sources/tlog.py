@@ -27,13 +27,12 @@ How it reads:
 
 A vehicle with no GLOBAL_POSITION_INT or GPS_RAW_INT at all (indoors: motion capture or
 vision) is read from LOCAL_POSITION_NED instead, placed about its GPS_GLOBAL_ORIGIN if it
-sent one, else about ``fuse.LOCAL_ORIGIN``; ``local_position_only`` is counted and its
+sent one, else about ``convert.LOCAL_ORIGIN``; ``local_position_only`` is counted and its
 ``position_sigma_m`` is 0 (no receiver bias: ``monitor.envelope``).
 """
 
 from __future__ import annotations
 
-import math
 import mmap
 import os
 import struct
@@ -41,9 +40,8 @@ from dataclasses import dataclass, field
 from typing import Iterator
 
 from ..errors import LogFormatError
-from ..geo import LocalFrame
 from ..messages import NAN, TelemetrySample
-from .fuse import LOCAL_ORIGIN, count as _count, fuse
+from .fuse import count as _count, fuse
 from .timebase import TimeBase
 from .tidy import merge, tidy
 
@@ -302,51 +300,16 @@ class TlogSource:
         self.position_sigma_m = {}
         for vid, msgs in messages.items():
             if vid not in with_global and any(name == "LOCAL_POSITION_NED" for _, name, _ in msgs):
-                messages[vid] = local_as_global(msgs)
+                messages[vid] = origin_first(msgs)
                 self.position_sigma_m[vid] = 0.0
                 _count(report, "local_position_only")
         per_vehicle = {vid: fuse(vid, msgs, report) for vid, msgs in messages.items()}
         return list(merge(tidy(samples, report) for _, samples in sorted(per_vehicle.items())))
 
 
-def local_as_global(messages: list[tuple[float, str, dict]]) -> list[tuple[float, str, dict]]:
-    """A vehicle's messages with each LOCAL_POSITION_NED (x, y, z NED m, vx, vy, vz m/s) as
-    GLOBAL_POSITION_INT fields about its GPS_GLOBAL_ORIGIN (the newest one before it, else
-    the first one it sent, else ``LOCAL_ORIGIN``)."""
-    first = next((fields for _, name, fields in messages if name == "GPS_GLOBAL_ORIGIN"), None)
-    frame = (_origin_frame(first) if first else None) or LocalFrame(*LOCAL_ORIGIN)
-    out = []
-    for t, name, fields in messages:
-        if name == "GPS_GLOBAL_ORIGIN":
-            frame = _origin_frame(fields) or frame
-            continue
-        if name != "LOCAL_POSITION_NED":
-            out.append((t, name, fields))
-            continue
-        try:
-            x, y, z = (float(fields[k]) for k in ("x", "y", "z"))
-        except (KeyError, TypeError, ValueError):
-            out.append((t, "GLOBAL_POSITION_INT", {"time_boot_ms": fields.get("time_boot_ms")}))
-            continue  # the fuser counts the missing field
-        lat, lon, alt = frame.point_to_geodetic(y, x, -z)
-        out.append((t, "GLOBAL_POSITION_INT", {
-            "time_boot_ms": fields.get("time_boot_ms"), "lat": lat * 1e7, "lon": lon * 1e7, "alt": alt * 1e3,
-            "vx": _cm_s(fields.get("vx")), "vy": _cm_s(fields.get("vy")), "vz": _cm_s(fields.get("vz"))}))
-    return out
-
-
-def _origin_frame(fields: dict) -> LocalFrame | None:
-    try:
-        lat, lon, alt = fields["latitude"] * 1e-7, fields["longitude"] * 1e-7, fields["altitude"] * 1e-3
-    except (KeyError, TypeError):
-        return None
-    if not (abs(lat) <= 90 and abs(lon) <= 180 and math.isfinite(alt)) or (lat == 0 and lon == 0):
-        return None
-    return LocalFrame(lat, lon, alt)
-
-
-def _cm_s(value) -> float | None:
-    try:
-        return float(value) * 100.0
-    except (TypeError, ValueError):
-        return None
+def origin_first(messages: list[tuple[float, str, dict]]) -> list[tuple[float, str, dict]]:
+    """A local-only vehicle's messages with its first GPS_GLOBAL_ORIGIN also in front, so
+    that the fuser places every LOCAL_POSITION_NED about it (a log often records the origin
+    after the first local positions; without one, about ``convert.LOCAL_ORIGIN``)."""
+    first = next((m for m in messages if m[1] == "GPS_GLOBAL_ORIGIN"), None)
+    return messages if first is None else [(messages[0][0], first[1], first[2])] + messages

@@ -14,7 +14,7 @@ Topics (instance 0 of each):
   With neither (indoors: motion capture or vision), ``vehicle_local_position`` x, y, z
   where ``xy_valid`` and ``z_valid`` (else ``invalid_local_position``), placed about its
   ``ref_lat``/``ref_lon``/``ref_alt`` when ``xy_global``, else about
-  ``fuse.LOCAL_ORIGIN``; ``local_position_only`` is counted and ``position_sigma_m`` is 0
+  ``convert.LOCAL_ORIGIN``; ``local_position_only`` is counted and ``position_sigma_m`` is 0
   (no receiver bias: ``monitor.envelope``).
 - velocity: ``vehicle_local_position`` vx, vy, vz (NED m/s) where ``v_xy_valid`` /
   ``v_z_valid``, else the GPS's ``vel_n/e/d_m_s`` where ``vel_ned_valid``, else NaN.
@@ -46,11 +46,11 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from ..convert import LOCAL_ORIGIN
 from ..errors import LogFormatError
 from ..geo import LocalFrame
 from ..messages import TelemetrySample
-from .fuse import (FALLBACK_EPOCH_S, LOCAL_ORIGIN, build_messages, count, fuse, latest_before,
-                   quaternion_to_euler)
+from .fuse import FALLBACK_EPOCH_S, build_messages, count, fuse, latest_before, quaternion_to_euler
 from .tidy import tidy
 
 MAGIC = b"ULog\x01\x12\x35"
