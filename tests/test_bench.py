@@ -45,3 +45,10 @@ def test_bench_predictor_repeats_the_flight_and_reports_the_fastest_pass():
     name, updates, mean, median, p99, best_mean, best_p99 = r.stdout.strip().splitlines()[-1].split()
     assert name == "default" and int(updates) > 100
     assert 0 < float(best_mean) <= float(mean) and 0 < float(best_p99) <= float(p99)
+
+
+def test_bench_predictor_times_the_whole_update_with_pipeline():
+    r = subprocess.run([sys.executable, "-m", "monitor.cli", "bench", "predictor", "--pipeline", "--duration", "20",
+                        "--repeat", "1"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "the whole update" in r.stdout and r.stdout.strip().splitlines()[-1].split()[0] == "default"

@@ -6,10 +6,11 @@ At every update the predictor under test (``--predictor``, default ``default``) 
 for the 20 horizons 0.5 … 10 s on the pipeline's track, and the envelope computes the
 calibrated radii and the circle normals: the same three calls the pipeline makes. Out:
 wall time per update of those calls, mean / median / p99 in µs over ``--repeat`` passes of
-the same flight (``--all``: every predictor variant of ``uavmon evaluate prediction``), and
-the mean and p99 of each update's fastest pass: the passes compute the same numbers, so
-that column leaves out what the machine, not the code, added to a call (preemption; on a
-VM, stolen time: see ``uavmon bench jitter``).
+the same flight (``--all``: every predictor variant of ``uavmon evaluate prediction``;
+``--pipeline``: the whole update, ``VehiclePipeline.process`` and encoding its three
+messages), and the mean and p99 of each update's fastest pass: the passes compute the same
+numbers, so that column leaves out what the machine, not the code, added to a call
+(preemption; on a VM, stolen time: see ``uavmon bench jitter``).
 
 A benchmark, not a test: it prints figures and never fails on them (target ≤ 1 ms).
 """
@@ -31,6 +32,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--type", default="fixed_wing", choices=["multicopter", "fixed_wing"])
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--repeat", type=int, default=3, metavar="N", help="passes of the flight (default 3)")
+    p.add_argument("--pipeline", action="store_true",
+                   help="time the whole update instead: VehiclePipeline.process (preprocessing, "
+                        "recognition, the config's predictor, envelope, fences) and encoding its three messages")
+
+
+def _measure_pipeline(samples, cfg) -> np.ndarray:
+    from monitor.messages import encode
+    from monitor.pipeline import VehiclePipeline
+
+    pipe = VehiclePipeline(samples[0].vehicle_id, cfg)
+    times = []
+    gc.disable()
+    try:
+        for s in samples:
+            t0 = time.perf_counter()
+            res = pipe.process(s)
+            if res is None:
+                continue
+            encode(res.clean), encode(res.state)
+            if res.prediction is not None:
+                encode(res.prediction)
+            times.append(time.perf_counter() - t0)
+    finally:
+        gc.enable()
+    return np.asarray(times[len(times) // 10:]) * 1e6
 
 
 def _measure(samples, factory, envelope_name: str, cfg) -> np.ndarray:
@@ -79,16 +105,28 @@ def run(args: argparse.Namespace) -> int:
     else:
         registry.load("uavmon.predictors", args.predictor)  # ConfigError for an unknown name
         cases = [(args.predictor, args.predictor, {})]
+    what = ("the whole update (process + three messages)" if args.pipeline
+            else "predict + envelope radii + normals")
     print(f"{len(samples)} samples, {args.rate:g} Hz {args.type}, 20 horizons (0.5 … 10 s), "
-          f"predict + envelope radii + normals per update, {args.repeat} pass(es):")
+          f"{what} per update, {args.repeat} pass(es):")
     print(f"{'predictor':<22}{'updates':>8}{'mean µs':>10}{'median':>9}{'p99':>9}"
           f"{'fastest pass: mean':>20}{'p99':>7}")
+    if args.pipeline:
+        config = config_mod.load(None)
+        cases = [(config.pipeline.predictor, None, None)]
     for name, ep, opts in cases:
+        if args.pipeline:
+            _print_row(name, np.stack([_measure_pipeline(samples, config) for _ in range(args.repeat)]))
+            continue
         factory = (lambda ep=ep, opts=opts: registry.create("uavmon.predictors", ep, dict(opts)))
         probe = factory()
         env_name = name if name in VARIANTS else getattr(probe, "name", name)
-        us = np.stack([_measure(samples, factory, env_name, cfg) for _ in range(args.repeat)])
-        best = us.min(axis=0)
-        print(f"{name:<22}{us.shape[1]:8d}{us.mean():10.0f}{np.median(us):9.0f}{np.percentile(us, 99):9.0f}"
-              f"{best.mean():20.0f}{np.percentile(best, 99):7.0f}")
+        _print_row(name, np.stack([_measure(samples, factory, env_name, cfg) for _ in range(args.repeat)]))
     return 0
+
+
+def _print_row(name: str, us: np.ndarray) -> None:
+    """One table row of (passes, updates) timings in µs."""
+    best = us.min(axis=0)
+    print(f"{name:<22}{us.shape[1]:8d}{us.mean():10.0f}{np.median(us):9.0f}{np.percentile(us, 99):9.0f}"
+          f"{best.mean():20.0f}{np.percentile(best, 99):7.0f}")
