@@ -45,6 +45,8 @@ LOCAL_MESSAGES = ("LOCAL_POSITION_NED",)
 #: Where positions in a local frame with no known origin are placed (latitude, longitude,
 #: AMSL altitude): PX4's default SITL home. Only shapes and times matter to the pipeline.
 LOCAL_ORIGIN = (47.397742, 8.545594, 488.0)
+_LOCAL_ORIGIN_FRAME = LocalFrame(*LOCAL_ORIGIN)
+#: Largest local coordinate (m) taken from LOCAL_POSITION_NED.
 MAX_LOCAL_M = 100_000.0
 
 
@@ -190,7 +192,7 @@ class TelemetryFuser:
 
     def _local_position(self, fields: dict, t_s: float) -> TelemetrySample:
         north, east, down = (_checked(k, _num(fields, k), -MAX_LOCAL_M, MAX_LOCAL_M) for k in ("x", "y", "z"))
-        frame = self.origin or _default_origin()
+        frame = self.origin or _LOCAL_ORIGIN_FRAME
         lat, lon, alt = frame.point_to_geodetic(east, north, -down)
         vn, ve, vd = self._velocity(fields, ("vx", "vy", "vz"), 1.0)
         boot = _num(fields, "time_boot_ms", 1e-3) if "time_boot_ms" in fields else NAN
@@ -212,15 +214,6 @@ class TelemetryFuser:
                 vn, ve = speed * math.cos(course), speed * math.sin(course)
         boot = _num(fields, "time_usec", 1e-6) if "time_usec" in fields else NAN
         return self._sample(t_s, lat, lon, alt, vn, ve, NAN, boot)
-
-
-_DEFAULT_ORIGIN: list[LocalFrame] = []
-
-
-def _default_origin() -> LocalFrame:
-    if not _DEFAULT_ORIGIN:
-        _DEFAULT_ORIGIN.append(LocalFrame(*LOCAL_ORIGIN))
-    return _DEFAULT_ORIGIN[0]
 
 
 def samples_from_mavlink(stream, counts: dict[str, int] | None = None):

@@ -32,7 +32,7 @@ import socket
 import threading
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, NamedTuple
 from urllib.parse import urlparse
 
 from .config import ServiceConfig
@@ -132,7 +132,7 @@ class MavlinkIngest:
         self._allowed = frozenset(cfg.allow_system_ids)
         self._tracked: set[int] = set()
         self._owner: dict[int, tuple[str, float]] = {}
-        self._taps: dict[int, tuple] = {}
+        self._taps: dict[int, _Tap] = {}
         self._local_taps: set[int] = set()
         self._sockets: list[socket.socket] = []
         self._threads: list[threading.Thread] = []
@@ -278,8 +278,8 @@ class MavlinkIngest:
         if self.mavsdk is not None:
             from mavsdk import log_unsubscribe
 
-            for system, tap, _cb in self._taps.values():
-                tap.destroy()
+            for tap in self._taps.values():
+                tap.plugin.destroy()
             self._taps.clear()
             self.mavsdk.destroy()
             log_unsubscribe()
@@ -363,7 +363,7 @@ class MavlinkIngest:
             # service whether that was an autopilot, so its first second is not lost.
             inbox = self._on_system(sid, system.has_autopilot())
             if inbox is None:
-                self._taps[sid] = (system, _NoTap(), None)
+                self._taps[sid] = _Tap(system, _NoTap(), None)
                 continue
             tap = MavlinkDirect(system)
             offer = inbox.offer
@@ -376,16 +376,16 @@ class MavlinkIngest:
 
             for name in MESSAGES:
                 tap.subscribe_message(name, on_message)
-            self._taps[sid] = (system, tap, on_message)
+            self._taps[sid] = _Tap(system, tap, on_message)
 
     def subscribe_local(self, system_id: int) -> bool:
         """Also deliver ``LOCAL_MESSAGES`` of ``system_id`` (a vehicle without a global
         position); whether that subscribed now. Event loop thread, like ``_scan_systems``."""
-        entry = self._taps.get(system_id)
-        if entry is None or entry[2] is None or system_id in self._local_taps:
+        tap = self._taps.get(system_id)
+        if tap is None or tap.callback is None or system_id in self._local_taps:
             return False
         for name in LOCAL_MESSAGES:
-            entry[1].subscribe_message(name, entry[2])
+            tap.plugin.subscribe_message(name, tap.callback)
         self._local_taps.add(system_id)
         return True
 
@@ -421,6 +421,12 @@ def pin_thread_state() -> None:
 class _NoTap:
     def destroy(self) -> None:
         pass
+
+
+class _Tap(NamedTuple):
+    system: object  # mavsdk System (kept alive with its plugin)
+    plugin: object  # its MavlinkDirect, or _NoTap for a system that is not served
+    callback: Callable | None
 
 
 #: MAVSDK's own count of subscription callbacks it dropped (from its log line).

@@ -196,19 +196,19 @@ def speed_by_course(speeds: np.ndarray, courses: np.ndarray) -> np.ndarray:
     order in wind/airspeed the ground speed is the airspeed plus the wind component along
     the course, so (b, c) estimate the wind (east, north) and a the airspeed. Needs the
     courses to cover a good part of a revolution; returns (a, b, c)."""
-    c, s = np.cos(courses), np.sin(courses)
+    cos, sin = np.cos(courses), np.sin(courses)
     # The 3×3 normal equations by Cramer's rule (np.linalg.solve costs more than the sums).
-    n, sc, ss = float(len(c)), float(c.sum()), float(s.sum())
-    scc, scs, sss = float(c @ c), float(c @ s), float(s @ s)
-    y0, y1, y2 = float(speeds.sum()), float(speeds @ c), float(speeds @ s)
+    n, sc, ss = float(len(cos)), float(cos.sum()), float(sin.sum())
+    scc, scs, sss = float(cos @ cos), float(cos @ sin), float(sin @ sin)
+    y0, y1, y2 = float(speeds.sum()), float(speeds @ cos), float(speeds @ sin)
     m00, m01, m02 = scc * sss - scs * scs, sc * sss - scs * ss, sc * scs - scc * ss
     det = n * m00 - sc * m01 + ss * m02
     if not abs(det) > 1e-12 * n ** 3:  # all on one course: no wind to see
         return np.array([y0 / max(n, 1.0), 0.0, 0.0])
     a = (y0 * m00 - sc * (y1 * sss - scs * y2) + ss * (y1 * scs - scc * y2)) / det
     b = (n * (y1 * sss - scs * y2) - y0 * m01 + ss * (sc * y2 - y1 * ss)) / det
-    cc = (n * (scc * y2 - y1 * scs) - sc * (sc * y2 - y1 * ss) + y0 * m02) / det
-    return np.array([a, b, cc])
+    c = (n * (scc * y2 - y1 * scs) - sc * (sc * y2 - y1 * ss) + y0 * m02) / det
+    return np.array([a, b, c])
 
 
 def orbit_path(track: Track, k: Kinematics, taus: np.ndarray, min_turn_rad: float,
