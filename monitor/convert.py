@@ -104,12 +104,7 @@ class TelemetryFuser:
                 raise TelemetryRejected("local_without_origin", "no GPS_GLOBAL_ORIGIN")
             return self._local_position(fields, t_s)
         if name == "GPS_GLOBAL_ORIGIN":
-            lat = _checked("latitude", _num(fields, "latitude", 1e-7), -90.0, 90.0)
-            lon = _checked("longitude", _num(fields, "longitude", 1e-7), -180.0, 180.0)
-            alt = _checked("altitude", _num(fields, "altitude", 1e-3), *ALT_RANGE_M)
-            if lat == 0 and lon == 0:
-                raise TelemetryRejected("no_fix", "origin lat = lon = 0")
-            self.origin = LocalFrame(lat, lon, alt)
+            self.origin = self._origin(fields)
             return None
         if name == "ATTITUDE":
             roll = _checked("roll", _num(fields, "roll"), -math.pi - 0.01, math.pi + 0.01)
@@ -189,6 +184,14 @@ class TelemetryFuser:
         vn, ve, vd = self._velocity(fields, ("vx", "vy", "vz"), 0.01)
         boot = _num(fields, "time_boot_ms", 1e-3) if "time_boot_ms" in fields else NAN
         return self._sample(t_s, lat, lon, alt, vn, ve, vd, boot)
+
+    def _origin(self, fields: dict) -> LocalFrame:
+        lat = _checked("latitude", _num(fields, "latitude", 1e-7), -90.0, 90.0)
+        lon = _checked("longitude", _num(fields, "longitude", 1e-7), -180.0, 180.0)
+        alt = _checked("altitude", _num(fields, "altitude", 1e-3), *ALT_RANGE_M)
+        if lat == 0 and lon == 0:
+            raise TelemetryRejected("no_fix", "origin lat = lon = 0")
+        return LocalFrame(lat, lon, alt)
 
     def _local_position(self, fields: dict, t_s: float) -> TelemetrySample:
         north, east, down = (_checked(k, _num(fields, k), -MAX_LOCAL_M, MAX_LOCAL_M) for k in ("x", "y", "z"))
