@@ -1,4 +1,5 @@
-"""The benchmark commands run and print or write their tables (`bench ingest` with the real MAVSDK on loopback)."""
+"""The benchmark commands run and print or write their tables (``bench ingest`` with the real MAVSDK
+on loopback)."""
 
 from __future__ import annotations
 

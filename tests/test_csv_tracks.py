@@ -10,11 +10,11 @@ import sys
 import numpy as np
 import pytest
 
+from monitor.convert import LOCAL_ORIGIN as ORIGIN
 from monitor.envelope import GNSS_SIGMA_M
 from monitor.errors import LogFormatError
 from monitor.geo import LocalFrame
 from monitor.sources import open_log
-from monitor.convert import LOCAL_ORIGIN as ORIGIN
 from monitor.sources.fuse import FALLBACK_EPOCH_S
 from monitor.store import HistoryStore
 

@@ -7,7 +7,9 @@ Zenoh session on loopback.
 from __future__ import annotations
 
 import json
+import math
 import signal
+import socket
 import sqlite3
 import subprocess
 import sys
@@ -16,6 +18,7 @@ import time
 
 import pytest
 import zenoh
+from pymavlink.dialects.v20 import common as mavlink2
 
 from monitor.sim import SimSpec, send_udp
 
@@ -161,11 +164,6 @@ def test_vehicle_without_global_position_is_read_from_its_local_one(tmp_path, ud
     """An indoor vehicle (motion capture: LOCAL_POSITION_NED about a GPS_GLOBAL_ORIGIN, no
     GLOBAL_POSITION_INT) beside a GNSS one: both are predicted, and only the indoor one
     costs the extra subscription."""
-    import math
-    import socket
-
-    from pymavlink.dialects.v20 import common as mavlink2
-
     zport, report = free_port(2), tmp_path / "report.json"
     proc = start_service(udp_port, zport, str(tmp_path / "local.db"), "--report", str(report))
     session = wait_listening(proc, zport)
