@@ -15,8 +15,8 @@ Position comes from GLOBAL_POSITION_INT; GPS_RAW_INT stands in only while a vehi
 sends no GLOBAL_POSITION_INT (``RAW_GPS_FALLBACK_S``), as some telemetry radios strip it.
 A vehicle with neither (indoors: motion capture, vision) is read from LOCAL_POSITION_NED
 (x, y, z NED m about its GPS_GLOBAL_ORIGIN, else about ``LOCAL_ORIGIN``; counted as
-``local_position``), under the same fallback rule; one that had a global position and lost
-it falls back to its local one only about the origin it sent.
+``local_position``), under the same fallback rule; a vehicle with a GPS receiver (a global
+position once, or a GPS_RAW_INT without a fix) only about the origin it sent.
 """
 
 from __future__ import annotations
@@ -79,6 +79,7 @@ class TelemetryFuser:
     acc: tuple[float, float, float] = (NAN, NAN, NAN)
     last_gpi_t_s: float = -math.inf
     last_global_t_s: float = -math.inf  # of the newest GLOBAL_POSITION_INT or GPS fix
+    gps_receiver: bool = False  # a GPS_RAW_INT said one is connected (fix or not)
     origin: LocalFrame | None = None  # from GPS_GLOBAL_ORIGIN
     counts: dict[str, int] = field(default_factory=dict)
 
@@ -90,6 +91,7 @@ class TelemetryFuser:
             self.last_global_t_s = t_s
             return sample
         if name == "GPS_RAW_INT":
+            self.gps_receiver = self.gps_receiver or fields.get("fix_type", 1) != 0  # 0: no GPS
             if t_s - self.last_gpi_t_s < RAW_GPS_FALLBACK_S:
                 return None
             sample = self._raw_gps(fields, t_s)
@@ -98,9 +100,7 @@ class TelemetryFuser:
         if name == "LOCAL_POSITION_NED":
             if t_s - self.last_global_t_s < RAW_GPS_FALLBACK_S:
                 return None
-            if self.origin is None and self.last_global_t_s > -math.inf:
-                # A GNSS vehicle that lost its fix: without its origin the local frame
-                # would land at LOCAL_ORIGIN, far from where it flies (and its fences).
+            if not self.local_position_usable():
                 raise TelemetryRejected("local_without_origin", "no GPS_GLOBAL_ORIGIN")
             return self._local_position(fields, t_s)
         if name == "GPS_GLOBAL_ORIGIN":
@@ -131,6 +131,13 @@ class TelemetryFuser:
                 self.press_hpa = _checked("abs_pressure", _num(fields, "abs_pressure"),
                                           *PRESSURE_RANGE_HPA)
         return None
+
+    def local_position_usable(self) -> bool:
+        """Whether LOCAL_POSITION_NED can stand for the position: about the origin the
+        vehicle sent, or, for one with no GPS receiver at all (indoors), about
+        ``LOCAL_ORIGIN``. A GNSS vehicle waiting for or having lost its fix has no place
+        without its origin: at ``LOCAL_ORIGIN`` it, and its fence checks, would be elsewhere."""
+        return self.origin is not None or (self.last_global_t_s == -math.inf and not self.gps_receiver)
 
     def _pressure_from_scaled(self) -> bool:
         return math.isfinite(self.press_hpa)

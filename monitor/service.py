@@ -294,7 +294,7 @@ class Service:
                     continue  # discovered, nothing handled yet: neither online nor lost
                 if (not v.local_position and now - v.discovered_s > RAW_GPS_FALLBACK_S
                         and now - v.fuser.last_global_t_s > RAW_GPS_FALLBACK_S
-                        and self.ingest.subscribe_local(v.system_id)):
+                        and v.fuser.local_position_usable() and self.ingest.subscribe_local(v.system_id)):
                     v.local_position = True
                     log.info("vehicle %d sends no global position: reading its LOCAL_POSITION_NED too",
                              v.system_id)

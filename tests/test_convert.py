@@ -87,6 +87,16 @@ def test_lost_fix_falls_back_to_local_only_about_a_known_origin():
         assert e.value.reason == reason
     with pytest.raises(TelemetryRejected):
         TelemetryFuser(4).update("GPS_GLOBAL_ORIGIN", {**ORIGIN, "latitude": 10**10}, 1.0)
+    # A receiver waiting for its first fix (outdoors, on the ground): no place without the origin.
+    waiting = TelemetryFuser(5)
+    with pytest.raises(TelemetryRejected):
+        waiting.update("GPS_RAW_INT", dict(fix_type=1, lat=0, lon=0, alt=0), 1.0)
+    assert not waiting.local_position_usable()
+    with pytest.raises(TelemetryRejected) as e:
+        waiting.update("LOCAL_POSITION_NED", LPN, 4.5)
+    assert e.value.reason == "local_without_origin"
+    waiting.update("GPS_GLOBAL_ORIGIN", ORIGIN, 5.0)
+    assert waiting.update("LOCAL_POSITION_NED", LPN, 5.1).lat_deg == pytest.approx(-35.3632, abs=1e-3)
 
 
 @given(st.dictionaries(st.sampled_from(list(GPI) + ["roll", "pitch", "yaw", "press_abs", "x", "y", "z",
