@@ -69,7 +69,6 @@ class Vehicle:
     online: bool = False
     last_seen_s: float = 0.0
     discovered_s: float = 0.0  # when its autopilot's HEARTBEAT made it a vehicle
-    local_position: bool = False  # its LOCAL_POSITION_NED is delivered too (no global position)
     counts: collections.Counter = field(default_factory=collections.Counter)
     task: asyncio.Task | None = None
 
@@ -292,10 +291,9 @@ class Service:
             for v in list(self.vehicles.values()):
                 if not v.is_vehicle or not v.last_seen_s:
                     continue  # discovered, nothing handled yet: neither online nor lost
-                if (not v.local_position and now - v.discovered_s > RAW_GPS_FALLBACK_S
-                        and now - v.fuser.last_global_t_s > RAW_GPS_FALLBACK_S
+                # subscribe_local is True only the first time (the ingest keeps the taps).
+                if (now - v.discovered_s > RAW_GPS_FALLBACK_S and now - v.fuser.last_global_t_s > RAW_GPS_FALLBACK_S
                         and v.fuser.local_position_usable() and self.ingest.subscribe_local(v.system_id)):
-                    v.local_position = True
                     log.info("vehicle %d sends no global position: reading its LOCAL_POSITION_NED too",
                              v.system_id)
                 # Liveness from the inbox too: a busy pipeline must not make a vehicle "lost".
