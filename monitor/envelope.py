@@ -62,6 +62,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ModelFileError
+from .jit import compiled
 from .messages import FLIGHT_STATES
 from .protocols import PredictedPath
 from .track import Track
@@ -505,23 +506,11 @@ class Envelope:
 
     def _check_matured(self, st: _OnlineState, track: Track) -> None:
         pend = st.pending
-        t = track.t
-        matured = pend.target_t <= t[-1] + 1e-5
-        if not matured.any():
-            return
-        rows, cols = np.nonzero(matured)
-        target = pend.target_t[rows, cols]
-        pos = track.pos
-        ok = target >= t[0]
-        where = np.stack([np.interp(target, t, pos[:, k]) for k in range(3)], axis=1)
-        diff = where - pend.centres[rows, cols]
-        miss = np.einsum("ij,ij->i", diff, diff) > pend.radii[rows, cols] ** 2
-        contrib = np.where(ok, pend.weight[rows] * (miss - (1.0 - self.probability)), 0.0)
-        st.log_f += self.aci_gamma * np.bincount(cols, weights=contrib, minlength=len(st.log_f))
-        st.checked += int(ok.sum())
-        st.misses += int((miss & ok).sum())
-        np.clip(st.log_f, *self.log_f_bounds, out=st.log_f)
-        pend.target_t[rows, cols] = np.inf
+        checked, misses = _check_matured(pend.target_t, pend.centres, pend.radii, pend.weight, track.t,
+                                         track.pos, st.log_f, self.aci_gamma, self.probability,
+                                         self.log_f_bounds[0], self.log_f_bounds[1])
+        st.checked += checked
+        st.misses += misses
 
     def _remember(self, st: _OnlineState, track: Track, path: PredictedPath, r: np.ndarray) -> None:
         pend = st.pending
@@ -535,3 +524,36 @@ class Envelope:
         pend.centres[i] = path.centres_enu_m
         pend.radii[i] = r
         pend.head = (i + 1) % pend.size
+
+
+@compiled
+def _check_matured(target_t, centres, radii, weight, t, pos, log_f, gamma, probability, lo, hi):
+    """Score every pending prediction whose time has come against the track's position
+    then (interpolated; ones older than the track are dropped unscored): a miss raises the
+    horizon's ``log_f`` by ``gamma·weight·p``, a hit lowers it by ``gamma·weight·(1 - p)``,
+    within [lo, hi]. Marks them done (``target_t`` inf); returns (scored, missed)."""
+    t_now, t_first = t[-1] + 1e-5, t[0]
+    step = np.zeros(len(log_f))
+    checked = misses = 0
+    any_matured = False
+    for i in range(target_t.shape[0]):
+        for h in range(target_t.shape[1]):
+            target = target_t[i, h]
+            if not target <= t_now:
+                continue
+            any_matured = True
+            target_t[i, h] = np.inf
+            if target < t_first:
+                continue
+            d2 = 0.0
+            for c in range(3):
+                d = np.interp(target, t, pos[:, c]) - centres[i, h, c]
+                d2 += d * d
+            miss = 1.0 if d2 > radii[i, h] ** 2 else 0.0
+            step[h] += weight[i] * (miss - (1.0 - probability))
+            checked += 1
+            misses += int(miss)
+    if any_matured:
+        for h in range(len(log_f)):
+            log_f[h] = min(max(log_f[h] + gamma * step[h], lo), hi)
+    return checked, misses

@@ -15,6 +15,7 @@ from __future__ import annotations
 import collections
 import logging
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -169,3 +170,26 @@ class VehiclePipeline:
             v[_GX], v[_GY], v[_GZ], v[_AX], v[_AY], v[_AZ],
             raw.time_boot_s, raw.received_t_s,
         )
+
+
+def warm_up(cfg: Config) -> float:
+    """Run a throwaway pipeline of ``cfg`` over a synthetic 25 s orbit at 10 Hz (reported
+    velocity, attitude and body rates), so that the compiled kernels (``monitor.jit``) are
+    loaded from their cache, or after an install compiled, before a vehicle waits on them.
+    Returns the seconds it took."""
+    start = time.perf_counter()
+    frame = LocalFrame(47.0, 8.0, 500.0)
+    pipe = VehiclePipeline(0, cfg)
+    t0, radius_m, speed_m_s = 1.7e9, 40.0, 12.0
+    omega = speed_m_s / radius_m
+    bank = math.atan(speed_m_s * omega / 9.80665)
+    for i in range(250):
+        t = 0.1 * i
+        a = omega * t
+        lat, lon, alt = frame.point_to_geodetic(radius_m * math.cos(a), radius_m * math.sin(a), 0.02 * i)
+        course = a + math.pi / 2.0
+        pipe.process(TelemetrySample(
+            0, t0 + t, lat, lon, alt, speed_m_s * math.sin(course), speed_m_s * math.cos(course), -0.2,
+            bank, 0.05, (math.pi / 2.0 - course) % (2.0 * math.pi), 955.0,
+            0.0, omega * math.sin(bank), -omega * math.cos(bank), 0.0, 0.0, -9.81, t, t0 + t))
+    return time.perf_counter() - start

@@ -33,7 +33,7 @@ from .convert import RAW_GPS_FALLBACK_S, TelemetryFuser
 from .errors import MonitorError, TelemetryRejected
 from .ingest import Inbox, MavlinkIngest
 from .messages import VehicleStatus, encode
-from .pipeline import StepResult, VehiclePipeline
+from .pipeline import StepResult, VehiclePipeline, warm_up
 from .protocols import SinkContext
 from .store import StoreWriter
 
@@ -109,6 +109,9 @@ class Service:
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
         self._loop = loop
+        took = warm_up(self.cfg)  # before any vehicle's update waits on a compiler
+        log.log(logging.WARNING if took > 5.0 else logging.DEBUG,
+                "numeric core ready in %.1f s%s", took, " (compiled: once after an install)" if took > 5.0 else "")
         try:
             self.bus = Bus(self.cfg.zenoh, self.cfg.zenoh.worker_id or None)
             if self.cfg.database.path:

@@ -180,7 +180,7 @@ def truth_kinematics(truth, times: np.ndarray) -> dict[str, np.ndarray]:
 def bp_dataset(logs: list[FlightLog], stride_s: float = FIT_STRIDE_S, window_s: float = 3.0):
     """Inputs (N, 7), targets (N, 4), the true state at each point and its key arrays."""
     from plugins.bpnet import kinematic_inputs
-    from plugins.kalman import estimate_kinematics
+    from plugins.kinematics import estimate_kinematics
 
     xs, ys, states, rec_states = [], [], [], []
     for log in logs:
@@ -230,7 +230,7 @@ def bp_rollout_rms(logs: list[FlightLog], nets: dict[str, dict[str, np.ndarray]]
                    stride_s: float = 2.0) -> dict[str, np.ndarray]:
     """RMS roll-out error per horizon of each network on (a subsample of) its own data."""
     from plugins.bpnet import rollout
-    from plugins.kalman import estimate_kinematics
+    from plugins.kinematics import estimate_kinematics
 
     sq: dict[str, list] = {s: [] for s in nets}
     n_steps = int(math.ceil(hs[-1] / BP_STEP_S))
@@ -281,7 +281,7 @@ def sa_dataset(logs: list[FlightLog], windows: Iterable[float], stride_s: float 
                remaining: dict[str, np.ndarray] | None = None):
     """Candidates, turning phase and spread regressors per window choice, the truth and
     the states at every fitting point."""
-    from plugins.kalman import estimate_kinematics
+    from plugins.kinematics import estimate_kinematics
     from plugins.state_aware import WEIGHT_HORIZONS_S, candidates, sigma_features, turning_phase
 
     hs = np.asarray(WEIGHT_HORIZONS_S)

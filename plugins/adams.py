@@ -37,7 +37,7 @@ import numpy as np
 
 from monitor.protocols import PredictedPath
 from monitor.track import Track
-from plugins.kalman import fitted_velocity, track_velocities
+from plugins.kinematics import fitted_velocity, track_velocities
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ recognition") is a one-step transition model in the vehicle's own heading-aligne
  7   heading turned so far in the current turning episode (rad, signed)
 ===  ===================================  ==========================================
 
-Inputs are read off the track by ``plugins.kalman.estimate_kinematics``; the targets are
+Inputs are read off the track by ``plugins.kinematics.estimate_kinematics``; the targets are
 the true changes over ``step_s`` in simulator flights (``uavmon train predictors``). Every
 left/right quantity is mirrored so a network sees left turns only (inputs 3, 6, 7 and
 outputs 1, 4 change sign for a right turn), which halves what it must learn.
@@ -48,7 +48,7 @@ from monitor.errors import ModelFileError
 from monitor.messages import FLIGHT_STATES
 from monitor.protocols import PredictedPath
 from monitor.track import Track
-from plugins.kalman import Kinematics, estimate_kinematics
+from plugins.kinematics import Kinematics, estimate_kinematics
 
 PREDICTORS_FORMAT = "uavmon.predictors"
 PREDICTORS_VERSION = 1

@@ -7,7 +7,7 @@ horizon from the vehicle's speed, turn rates and fit residual.
 
 The recognised state chooses the models' parameters and weights them:
 
-* **Kinematics** come from ``plugins.kalman.estimate_kinematics`` over a window that
+* **Kinematics** come from ``plugins.kinematics.estimate_kinematics`` over a window that
   depends on the state (short where a manoeuvre may begin, long in an orbit where a
   steady turn rate is best averaged).
 * Horizontal candidates: ``cv`` (straight on), ``ct`` (the current turn rate held: an
@@ -57,11 +57,13 @@ from pathlib import Path
 import numpy as np
 
 from monitor.errors import ModelFileError
+from monitor.jit import compiled
 from monitor.messages import FLIGHT_STATES
 from monitor.protocols import PredictedPath
 from monitor.track import Track
 from plugins.bpnet import DEFAULT_MODEL_PATH, load_predictor_models
-from plugins.kalman import MAX_TURN_RATE_DEG_S, Kinematics, arcs, estimate_kinematics, track_velocities
+from plugins.kalman import arcs
+from plugins.kinematics import MAX_TURN_RATE_DEG_S, Kinematics, estimate_kinematics, track_velocities
 
 H_MODELS = ("cv", "ct", "ct_fade", "orbit", "ct_rest", "orbit_rest", "ct_recent", "ct_now", "ct_now_fade",
             "ct_recent_fade", "ct_trend", "cv_accel")
@@ -125,7 +127,10 @@ DEFAULT_SIGMA_COEF = np.array([[(0.5 + 0.15 * h + 0.06 * h * h) ** 2, 0.0, 0.0, 
 
 
 # ------------------------------------------------------------------------- pure core
-def along_track_m(taus: np.ndarray, speed: float, a_long: float) -> np.ndarray:
+# Compiled like ``plugins.kinematics`` (numba, cached): loops over a few horizons and
+# sub-steps, where numpy calls on arrays that small cost more than the arithmetic.
+@compiled
+def along_track_m(taus, speed, a_long):
     """Distance flown after ``taus`` at ``speed`` changing at ``a_long``: braking ends in a
     stop, speeding up lasts at most ``ACCEL_HOLD_S``."""
     if a_long < 0.0:
@@ -135,72 +140,104 @@ def along_track_m(taus: np.ndarray, speed: float, a_long: float) -> np.ndarray:
     return speed * taus + a_long * t * (taus - 0.5 * t)
 
 
-def fit_circle(points: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """Algebraic (Kåsa) least-squares circle through (N, 2) points: centre, radius, RMS.
+@compiled
+def fit_circle(points):
+    """Algebraic (Kåsa) least-squares circle through (N, 2) points: centre, radius, RMS
+    (an infinite radius for collinear points).
 
     About the points' mean, ``u² + v² ≈ a u + b v + c`` has normal equations whose ``c``
     row decouples (Σu = Σv = 0): a 2×2 solve, ``c`` the mean of ``u² + v²``."""
-    x, y = points[:, 0], points[:, 1]
-    mx, my = float(x.sum()) / len(x), float(y.sum()) / len(y)
-    u, v = x - mx, y - my
-    b = u * u + v * v
-    suu, suv, svv = float(u @ u), float(u @ v), float(v @ v)
-    sub, svb = float(u @ b), float(v @ b)
+    n = len(points)
+    mx = my = 0.0
+    for i in range(n):
+        mx += points[i, 0]
+        my += points[i, 1]
+    mx /= n
+    my /= n
+    suu = suv = svv = sub = svb = sb = 0.0
+    for i in range(n):
+        u, v = points[i, 0] - mx, points[i, 1] - my
+        b = u * u + v * v
+        suu += u * u
+        suv += u * v
+        svv += v * v
+        sub += u * b
+        svb += v * b
+        sb += b
     det = suu * svv - suv * suv
     if not det > 1e-12 * max(suu * svv, 1e-300):  # collinear (or one) point(s): no circle
         return np.array([mx, my]), math.inf, math.inf
     cx = 0.5 * (svv * sub - suv * svb) / det
     cy = 0.5 * (suu * svb - suv * sub) / det
-    r = math.sqrt(max(float(b.mean()) + cx * cx + cy * cy, 0.0))
-    d = np.hypot(u - cx, v - cy) - r
-    return np.array([cx + mx, cy + my]), r, math.sqrt(float(d @ d) / len(d))
+    r = math.sqrt(max(sb / n + cx * cx + cy * cy, 0.0))
+    ss = 0.0
+    for i in range(n):
+        d = math.hypot(points[i, 0] - mx - cx, points[i, 1] - my - cy) - r
+        ss += d * d
+    return np.array([cx + mx, cy + my]), r, math.sqrt(ss / n)
 
 
-def fade_integral(taus: np.ndarray, fade_s: float) -> np.ndarray:
+@compiled
+def fade_integral(taus, fade_s):
     """``∫₀^τ e^{-u/T} du = T(1 - e^{-τ/T})``."""
     return fade_s * (1.0 - np.exp(-taus / fade_s))
 
 
-def fading_arcs(v_h: np.ndarray, omegas: np.ndarray, taus: np.ndarray, fade_s: np.ndarray,
-                substeps: int = 4, omega_end: np.ndarray | None = None) -> np.ndarray:
+@compiled
+def fading_arcs(v_h, omegas, taus, fade_s, substeps=4, omega_end=None):
     """(K, H, 2) displacements of a horizontal velocity whose turn rate goes from ω_k to
     ω_end,k (default 0) as ω_end + (ω − ω_end) e^{-τ/T_k}.
 
     The course is θ(τ) = θ₀ + ω_end τ + (ω − ω_end) T (1 − e^{-τ/T}); positions are
     integrated by the midpoint rule on a grid ``substeps`` times finer than the horizons'
-    spacing, every arc at once."""
+    spacing and interpolated linearly at the horizons."""
     speed = math.hypot(v_h[0], v_h[1])
     theta0 = math.atan2(v_h[1], v_h[0])
-    t_max = float(taus[-1])
+    t_max = taus[-1]
     n = max(8, int(math.ceil(t_max / 0.5)) * substeps)
     dt = t_max / n
-    mid = (np.arange(n) + 0.5) * dt
-    fade = np.asarray(fade_s, dtype=float)[:, None]
-    w = np.asarray(omegas, dtype=float)[:, None]
-    w_end = np.zeros_like(w) if omega_end is None else np.asarray(omega_end, dtype=float)[:, None]
-    theta = theta0 + w_end * mid + (w - w_end) * (fade * (1.0 - np.exp(-mid / fade)))
-    k = len(fade)
-    en = np.zeros((k, n + 1, 2))
-    np.cumsum(speed * dt * np.cos(theta), axis=1, out=en[:, 1:, 0])
-    np.cumsum(speed * dt * np.sin(theta), axis=1, out=en[:, 1:, 1])
-    x = np.clip(taus / dt, 0.0, n)  # linear interpolation on the uniform grid
-    i = np.minimum(x.astype(int), n - 1)
-    f = (x - i)[None, :, None]
-    return en[:, i] * (1.0 - f) + en[:, i + 1] * f
+    out = np.empty((len(fade_s), len(taus), 2))
+    en = np.zeros((n + 1, 2))
+    for k in range(len(fade_s)):
+        w, fade = omegas[k], fade_s[k]
+        w_end = 0.0 if omega_end is None else omega_end[k]
+        e = nn = 0.0
+        for j in range(n):
+            mid = (j + 0.5) * dt
+            theta = theta0 + w_end * mid + (w - w_end) * (fade * (1.0 - math.exp(-mid / fade)))
+            e += speed * dt * math.cos(theta)
+            nn += speed * dt * math.sin(theta)
+            en[j + 1, 0], en[j + 1, 1] = e, nn
+        for h in range(len(taus)):
+            x = min(max(taus[h] / dt, 0.0), float(n))
+            i = min(int(x), n - 1)
+            f = x - i
+            for c in range(2):
+                out[k, h, c] = en[i, c] * (1.0 - f) + en[i + 1, c] * f
+    return out
 
 
-def speed_by_course(speeds: np.ndarray, courses: np.ndarray) -> np.ndarray:
+@compiled
+def speed_by_course(speeds, courses):
     """Least-squares ``s(θ) = a + b cos θ + c sin θ`` of ground speed on course.
 
     In a steady wind a vehicle holding its airspeed flies fastest downwind: to first
     order in wind/airspeed the ground speed is the airspeed plus the wind component along
     the course, so (b, c) estimate the wind (east, north) and a the airspeed. Needs the
     courses to cover a good part of a revolution; returns (a, b, c)."""
-    cos, sin = np.cos(courses), np.sin(courses)
-    # The 3×3 normal equations by Cramer's rule (np.linalg.solve costs more than the sums).
-    n, sc, ss = float(len(cos)), float(cos.sum()), float(sin.sum())
-    scc, scs, sss = float(cos @ cos), float(cos @ sin), float(sin @ sin)
-    y0, y1, y2 = float(speeds.sum()), float(speeds @ cos), float(speeds @ sin)
+    n = float(len(courses))
+    sc = ss = scc = scs = sss = y0 = y1 = y2 = 0.0
+    for i in range(len(courses)):
+        co, si, sp = math.cos(courses[i]), math.sin(courses[i]), speeds[i]
+        sc += co
+        ss += si
+        scc += co * co
+        scs += co * si
+        sss += si * si
+        y0 += sp
+        y1 += sp * co
+        y2 += sp * si
+    # The 3×3 normal equations by Cramer's rule.
     m00, m01, m02 = scc * sss - scs * scs, sc * sss - scs * ss, sc * scs - scc * ss
     det = n * m00 - sc * m01 + ss * m02
     if not abs(det) > 1e-12 * n ** 3:  # all on one course: no wind to see
@@ -209,6 +246,58 @@ def speed_by_course(speeds: np.ndarray, courses: np.ndarray) -> np.ndarray:
     b = (n * (y1 * sss - scs * y2) - y0 * m01 + ss * (sc * y2 - y1 * ss)) / det
     c = (n * (scc * y2 - y1 * scs) - sc * (sc * y2 - y1 * ss) + y0 * m02) / det
     return np.array([a, b, c])
+
+
+@compiled
+def _orbit(rows, p0_h, speed_h, omega, taus, span_s, max_resid_m, step_s, exit_after_rad):
+    """``orbit_path``'s arithmetic on the episode's rows: (found, orbit, leave)."""
+    empty = np.zeros((0, 2))
+    centre, radius, resid = fit_circle(rows[:, 1:3])
+    if not (5.0 < radius < 400.0) or resid > max_resid_m:
+        return False, empty, empty
+    sense = 1.0 if omega > 0 else -1.0
+    phi = math.atan2(p0_h[1] - centre[1], p0_h[0] - centre[0])
+    # Speed along the orbit: a + b cos θ + c sin θ, from the episode's velocities.
+    vel, _ = track_velocities(rows, True)
+    sp = np.hypot(vel[:, 0], vel[:, 1])
+    ok = sp > 1.0
+    a, b, c = speed_h, 0.0, 0.0
+    if ok.sum() >= 12 and span_s * abs(omega) > math.pi:
+        coef = speed_by_course(sp[ok], np.arctan2(vel[ok, 1], vel[ok, 0]))
+        if math.hypot(coef[1], coef[2]) < 0.8 * coef[0]:
+            a, b, c = coef[0], coef[1], coef[2]
+    theta_now = phi + sense * math.pi / 2.0
+    a += speed_h - (a + b * math.cos(theta_now) + c * math.sin(theta_now))  # anchor to now
+    t_max = taus[-1]
+    n = max(1, int(math.ceil(t_max / step_s)))
+    h = t_max / n
+    phis = np.empty(n + 1)
+    phis[0] = phi
+    for j in range(n):  # midpoint rule on dφ/dτ = sense · s(θ) / R
+        th = phi + sense * math.pi / 2.0
+        s1 = max(a + b * math.cos(th) + c * math.sin(th), 0.0)
+        mid = phi + 0.5 * h * sense * s1 / radius
+        th = mid + sense * math.pi / 2.0
+        s2 = max(a + b * math.cos(th) + c * math.sin(th), 0.0)
+        phi += h * sense * s2 / radius
+        phis[j + 1] = phi
+    grid = np.arange(n + 1) * h
+    phi_h = np.interp(taus, grid, phis)
+    orbit = np.empty((len(taus), 2))
+    orbit[:, 0] = centre[0] + radius * np.cos(phi_h)
+    orbit[:, 1] = centre[1] + radius * np.sin(phi_h)
+    leave = orbit.copy()
+    turned_ahead = np.abs(phis - phis[0])
+    if turned_ahead[-1] > exit_after_rad:
+        t_exit = np.interp(exit_after_rad, turned_ahead, grid)
+        phi_e = phis[0] + sense * exit_after_rad
+        th_e = phi_e + sense * math.pi / 2.0
+        s_e = max(a + b * math.cos(th_e) + c * math.sin(th_e), 0.0)
+        for i in range(len(taus)):
+            if taus[i] > t_exit:
+                leave[i, 0] = centre[0] + radius * math.cos(phi_e) + (taus[i] - t_exit) * s_e * math.cos(th_e)
+                leave[i, 1] = centre[1] + radius * math.sin(phi_e) + (taus[i] - t_exit) * s_e * math.sin(th_e)
+    return True, orbit, leave
 
 
 def orbit_path(track: Track, k: Kinematics, taus: np.ndarray, min_turn_rad: float,
@@ -232,52 +321,9 @@ def orbit_path(track: Track, k: Kinematics, taus: np.ndarray, min_turn_rad: floa
     rows = track.tail(min(span_s, 60.0))
     if len(rows) < 8:
         return None
-    centre, radius, resid = fit_circle(rows[:, 1:3])
-    if not (5.0 < radius < 400.0) or resid > max_resid_m:
-        return None
-    sense = 1.0 if omega > 0 else -1.0
-    rel = k.p0[0:2] - centre
-    phi = math.atan2(rel[1], rel[0])
-    # Speed along the orbit: a + b cos θ + c sin θ, from the episode's velocities.
-    vel, _ = track_velocities(rows)
-    sp = np.hypot(vel[:, 0], vel[:, 1])
-    ok = sp > 1.0
-    coef = np.array([k.speed_h, 0.0, 0.0])
-    if ok.sum() >= 12 and span_s * abs(omega) > math.pi:
-        coef = speed_by_course(sp[ok], np.arctan2(vel[ok, 1], vel[ok, 0]))
-        if not (np.hypot(coef[1], coef[2]) < 0.8 * coef[0]):
-            coef = np.array([k.speed_h, 0.0, 0.0])
-    a, b, c = (float(v) for v in coef)
-    theta_now = phi + sense * math.pi / 2.0
-    a += k.speed_h - (a + b * math.cos(theta_now) + c * math.sin(theta_now))  # anchor to now
-    t_max = float(taus[-1])
-    n = max(1, int(math.ceil(t_max / step_s)))
-    h = t_max / n
-    phis = [phi]
-    for _ in range(n):  # midpoint rule on dφ/dτ = sense · s(θ) / R
-        th = phi + sense * math.pi / 2.0
-        s1 = max(a + b * math.cos(th) + c * math.sin(th), 0.0)
-        mid = phi + 0.5 * h * sense * s1 / radius
-        th = mid + sense * math.pi / 2.0
-        s2 = max(a + b * math.cos(th) + c * math.sin(th), 0.0)
-        phi += h * sense * s2 / radius
-        phis.append(phi)
-    grid = np.arange(n + 1) * h
-    phis_a = np.asarray(phis)
-    phi_h = np.interp(taus, grid, phis_a)
-    orbit = centre + radius * np.stack([np.cos(phi_h), np.sin(phi_h)], axis=1)
-    leave = orbit
-    turned_ahead = np.abs(phis_a - phis_a[0])
-    if turned_ahead[-1] > exit_after_rad:
-        t_exit = float(np.interp(exit_after_rad, turned_ahead, grid))
-        phi_e = phis_a[0] + sense * exit_after_rad
-        th_e = phi_e + sense * math.pi / 2.0
-        s_e = max(a + b * math.cos(th_e) + c * math.sin(th_e), 0.0)
-        p_e = centre + radius * np.array([math.cos(phi_e), math.sin(phi_e)])
-        after = taus > t_exit
-        leave = orbit.copy()
-        leave[after] = p_e + np.outer(taus[after] - t_exit, s_e * np.array([math.cos(th_e), math.sin(th_e)]))
-    return orbit, leave
+    found, orbit, leave = _orbit(rows, k.p0[0:2], k.speed_h, omega, taus, span_s, max_resid_m, step_s,
+                                 exit_after_rad)
+    return (orbit, leave) if found else None
 
 
 def effective_omega(k: Kinematics) -> float:
@@ -337,25 +383,53 @@ def candidates(track: Track, k: Kinematics, taus: np.ndarray, fade_s: float = 4.
     ``remaining`` holds the expected-remaining-turn tables of turns and circles (learnt);
     the circle's is used in the circle state, the turn's otherwise."""
     rem = remaining or DEFAULT_REMAINING
-    v_h = k.v[0:2]
-    p0 = k.p0[0:2]
     omega = effective_omega(k)
-    const = p0 + arcs(v_h, np.array([0.0, omega, k.omega_recent, k.omega_now]), taus)  # cv, ct, ct_recent, ct_now
     to_come = math.radians(expected_remaining_deg(math.degrees(k.turned),
                                                   rem["circle" if state == "circle" else "turn"]))
-    rest_s = float(np.clip(to_come / abs(omega), 0.3, 60.0)) if abs(omega) > 1e-3 else fade_s
-    fading = p0 + fading_arcs(v_h, np.array([omega, omega, k.omega_now, k.omega_recent, k.omega_now]), taus,
-                              np.array([fade_s, rest_s, QUICK_FADE_S, QUICK_FADE_S, TREND_TAU_S]),
-                              omega_end=np.array([0.0, 0.0, 0.0, 0.0, trend_omega(k)]))
-    ct_fade, ct_rest = fading[0], (fading[1] if abs(omega) > 1e-3 else const[0])
+    rest_s = min(max(to_come / abs(omega), 0.3), 60.0) if abs(omega) > 1e-3 else fade_s
     orbits = orbit_path(track, k, taus, math.radians(orbit_min_turn_deg), exit_after_rad=to_come, omega=omega)
-    orbit, orbit_rest = orbits if orbits is not None else (const[1], ct_rest)
-    heading = v_h / k.speed_h if k.speed_h > 0.1 else np.zeros(2)
-    cv_accel = p0 + along_track_m(taus, k.speed_h, k.a_long)[:, None] * heading
-    horiz = np.stack([const[0], const[1], ct_fade, orbit, ct_rest, orbit_rest, const[2], const[3], fading[2],
-                      fading[3], fading[4], cv_accel])
-    u0, vz = k.p0[2], k.v[2]
-    vert = np.stack([u0 + vz * taus, u0 + vz * fade_integral(taus, fade_s), np.full(len(taus), u0)])
+    orbit, orbit_rest = orbits if orbits is not None else (_NO_ORBIT, _NO_ORBIT)
+    return _candidate_paths(k.p0, k.v, k.speed_h, omega, k.omega_recent, k.omega_now, trend_omega(k),
+                            k.a_long, taus, fade_s, rest_s, orbit, orbit_rest)
+
+
+_NO_ORBIT = np.zeros((0, 2))
+
+
+@compiled
+def _candidate_paths(p0, v, speed_h, omega, omega_recent, omega_now, omega_trend, a_long, taus, fade_s,
+                     rest_s, orbit, orbit_rest):
+    """``candidates``' paths, in ``H_MODELS`` and ``V_MODELS`` order (an empty ``orbit``:
+    none, the orbits are the turn and the ended turn)."""
+    v_h, p = v[0:2], p0[0:2]
+    const = arcs(v_h, np.array([0.0, omega, omega_recent, omega_now]), taus)  # cv, ct, ct_recent, ct_now
+    fading = fading_arcs(v_h, np.array([omega, omega, omega_now, omega_recent, omega_now]), taus,
+                         np.array([fade_s, rest_s, QUICK_FADE_S, QUICK_FADE_S, TREND_TAU_S]), 4,
+                         np.array([0.0, 0.0, 0.0, 0.0, omega_trend]))
+    n_h = len(taus)
+    horiz = np.empty((len(H_MODELS), n_h, 2))
+    heading = v_h / speed_h if speed_h > 0.1 else np.zeros(2)
+    along = along_track_m(taus, speed_h, a_long)
+    for h in range(n_h):
+        for c in range(2):
+            ct_rest = p[c] + (fading[1, h, c] if abs(omega) > 1e-3 else const[0, h, c])
+            horiz[0, h, c] = p[c] + const[0, h, c]
+            horiz[1, h, c] = p[c] + const[1, h, c]
+            horiz[2, h, c] = p[c] + fading[0, h, c]
+            horiz[3, h, c] = orbit[h, c] if len(orbit) else p[c] + const[1, h, c]
+            horiz[4, h, c] = ct_rest
+            horiz[5, h, c] = orbit_rest[h, c] if len(orbit) else ct_rest
+            horiz[6, h, c] = p[c] + const[2, h, c]
+            horiz[7, h, c] = p[c] + const[3, h, c]
+            horiz[8, h, c] = p[c] + fading[2, h, c]
+            horiz[9, h, c] = p[c] + fading[3, h, c]
+            horiz[10, h, c] = p[c] + fading[4, h, c]
+            horiz[11, h, c] = p[c] + along[h] * heading[c]
+    u0, vz = p0[2], v[2]
+    vert = np.empty((len(V_MODELS), n_h))
+    vert[0] = u0 + vz * taus
+    vert[1] = u0 + vz * fade_integral(taus, fade_s)
+    vert[2] = u0
     return horiz, vert
 
 

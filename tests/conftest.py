@@ -1,4 +1,4 @@
-"""Shared fixtures: free loopback ports, a temporary SQLite path, the shared real logs."""
+"""Shared fixtures: the compiled core, free loopback ports, a temporary SQLite path, the shared real logs."""
 
 from __future__ import annotations
 
@@ -21,6 +21,16 @@ def free_port(kind: int = socket.SOCK_DGRAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compiled_core() -> None:
+    """Compile the numeric core (``monitor.jit``) once, here, or load its cache: so that no
+    service a test starts spends its first seconds in the compiler."""
+    from monitor import config
+    from monitor.pipeline import warm_up
+
+    warm_up(config.load(None))
 
 
 @pytest.fixture

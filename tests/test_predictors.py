@@ -16,7 +16,8 @@ from plugins.adams import AdamsPredictor, adams_integrate
 from plugins.bpnet import DEFAULT_MODEL_PATH, BPNetPredictor, rollout
 from plugins.kalman import (CoordinatedTurnPredictor, IMMPredictor, KalmanCAPredictor,
                             KalmanCVPredictor, TrackCursor, arc_displacements, cv_transition,
-                            estimate_kinematics, propagate)
+                            propagate)
+from plugins.kinematics import estimate_kinematics
 from plugins.state_aware import StateAwarePredictor, fit_circle
 
 HORIZONS = np.arange(0.5, 10.01, 0.5)
@@ -321,7 +322,7 @@ def test_a_braking_track_gets_a_braking_candidate():
 
 
 def test_a_1_hz_track_stretches_the_window_and_keeps_the_reported_velocity():
-    from plugins.kalman import MIN_FIT_ROWS
+    from plugins.kinematics import MIN_FIT_ROWS
 
     t = np.arange(0.0, 20.01, 1.0)
     rows = np.zeros((len(t), len(COL)))
@@ -451,7 +452,7 @@ def test_predictions_for_the_first_half_do_not_change_when_the_log_is_cut():
 
 def _kin(omega_deg_s: float, now_deg_s: float, speed: float = 15.0, se_deg_s: float = 0.2,
          now_dot_deg_s2: float = 0.0):
-    from plugins.kalman import Kinematics
+    from plugins.kinematics import Kinematics
 
     return Kinematics(np.zeros(3), np.array([speed, 0.0, 0.0]), np.zeros(3), speed, 0.0,
                       math.radians(omega_deg_s), 0.0, 0.0, 0.0, 0.5, 0.1, math.radians(se_deg_s),
@@ -483,7 +484,7 @@ def test_state_aware_spread_widens_with_speed_times_turn_rate():
 
 
 def test_lean_unwrap_is_numpys():
-    from plugins.kalman import unwrap
+    from plugins.kinematics import unwrap
 
     rng = np.random.default_rng(0)
     for _ in range(300):
@@ -514,7 +515,7 @@ def test_precise_positions_fit_the_newest_arc_only():
     """Motion-capture positions (mm) fit the position-only arc over the newest 0.6 s, so a
     braking vehicle's velocity lags less; GNSS-like noise, a slow grid or an interpolated
     row keep the whole window."""
-    from plugins.kalman import precise_positions
+    from plugins.kinematics import precise_positions
 
     precise, v_true = _braking_track(0.002)
     rows = precise.tail(2.0)

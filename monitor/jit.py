@@ -1,0 +1,16 @@
+"""The numeric core's compiler: numba ``njit`` kernels, cached on disk, free of the GIL.
+
+A worker spends its time on one vehicle update after another, each a few dozen numpy calls
+on arrays of a few dozen rows, where the calls cost more than the arithmetic. The hot
+stages (``plugins.kinematics``, the state-aware candidates, ``kalman.arcs``, the envelope's
+online check) are therefore plain loops compiled by numba. ``cache=True`` writes the
+machine code beside each module (``__pycache__/*.nbi``, ``*.nbc``; numba falls back to a
+per-user folder where that is not writable), so only the first process after an install
+or a source change compiles (about 20 s here); ``monitor.pipeline.warm_up`` does that, or
+loads the cache, before a service serves anyone. ``nogil=True`` lets the MAVSDK and Zenoh
+callback threads run while a kernel does.
+"""
+
+from numba import njit
+
+compiled = njit(cache=True, nogil=True)
