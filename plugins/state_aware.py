@@ -433,11 +433,24 @@ def _candidate_paths(p0, v, speed_h, omega, omega_recent, omega_now, omega_trend
     return horiz, vert
 
 
-def combine(horiz: np.ndarray, vert: np.ndarray, w_h: np.ndarray, w_v: np.ndarray) -> np.ndarray:
-    """(H, 3) centres from candidates and per-horizon weights (H, M_h), (H, M_v)."""
-    e_n = np.einsum("mhj,hm->hj", horiz, w_h)
-    u = np.einsum("mh,hm->h", vert, w_v)
-    return np.concatenate([e_n, u[:, None]], axis=1)
+@compiled
+def combine(horiz, vert, w_h, w_v, sigma_coef, features):
+    """(H, 3) centres from candidates and per-horizon weights (H, M_h), (H, M_v), and the
+    spread (H,) ``sqrt(max(sigma_coef · features, 0.01))``."""
+    n_h = horiz.shape[1]
+    centres = np.zeros((n_h, 3))
+    sigma = np.empty(n_h)
+    for h in range(n_h):
+        for m in range(horiz.shape[0]):
+            centres[h, 0] += horiz[m, h, 0] * w_h[h, m]
+            centres[h, 1] += horiz[m, h, 1] * w_h[h, m]
+        for m in range(vert.shape[0]):
+            centres[h, 2] += vert[m, h] * w_v[h, m]
+        s2 = 0.0
+        for j in range(len(features)):
+            s2 += sigma_coef[h, j] * features[j]
+        sigma[h] = math.sqrt(max(s2, 0.01))
+    return centres, sigma
 
 
 # --------------------------------------------------------------------------- plugin
@@ -491,6 +504,7 @@ class StateAwarePredictor:
             self.orbit_min_turn_deg = orbit_min_turn_deg
         self.w_h, self.w_v, self.sigma_coef = w_h, w_v, sig
         self._wh_grid = np.asarray(WEIGHT_HORIZONS_S)
+        self._hs_seen, self._hs_on_grid = None, False
 
     def key(self, state: str) -> str:
         return state if self.state_aware and state in FLIGHT_STATES else "any"
@@ -502,7 +516,9 @@ class StateAwarePredictor:
     def _weights_at(self, key: str, phase: int, hs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         i = WEIGHT_KEYS.index(key)
         w_h, w_v, sig = self.w_h[i, phase], self.w_v[i, phase], self.sigma_coef[i, phase]
-        if len(hs) == len(self._wh_grid) and np.array_equal(hs, self._wh_grid):
+        if hs is not self._hs_seen:  # the pipeline passes the same horizons every update
+            self._hs_seen, self._hs_on_grid = hs, len(hs) == len(self._wh_grid) and np.array_equal(hs, self._wh_grid)
+        if self._hs_on_grid:
             return w_h, w_v, sig
         grid = self._wh_grid
 
@@ -517,6 +533,5 @@ class StateAwarePredictor:
         k = self.kinematics(track, state)
         horiz, vert = candidates(track, k, hs, self.fade_s, self.orbit_min_turn_deg, state, self.remaining)
         w_h, w_v, sig = self._weights_at(key, turning_phase(k), hs)
-        centres = combine(horiz, vert, w_h, w_v)
-        sigma = np.sqrt(np.maximum(sig @ sigma_features(k), 0.01))
+        centres, sigma = combine(horiz, vert, w_h, w_v, sig, sigma_features(k))
         return PredictedPath(hs, centres, sigma)
