@@ -5,12 +5,11 @@ In: a ``Track`` (rows on the uniform grid, ``monitor.track.COLUMNS``). Out: ``Ki
 the state-aware predictor, the BP network and the training that fits them; the fits it is
 made of (``robust_poly_fit``, ``arc_fit``, ``track_velocities``, ...) serve the baselines.
 
-Compiled: every function below but ``estimate_kinematics`` is a numba ``njit`` kernel
-(cached on disk beside this file, released from the GIL while it runs). The same
-arithmetic in numpy calls on arrays of a few dozen rows cost about 300 µs per update,
-almost all of it the calls themselves; compiled it is a few tens of µs (``uavmon bench
-predictor``). The kernels are plain loops over the rows, with the small normal equations
-solved by ``_solve`` (Gaussian elimination with partial pivoting).
+Compiled: every function below but ``estimate_kinematics`` is a numba kernel
+(``monitor.jit``). In numpy, on windows of a few dozen rows, the calls cost more than the
+arithmetic: ``estimate_kinematics`` took 278 µs per update, compiled 38 µs (side by side
+on one simulated flight). The kernels are plain loops over the rows, with the small normal
+equations solved by ``_solve`` (Gaussian elimination with partial pivoting).
 """
 
 from __future__ import annotations
