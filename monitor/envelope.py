@@ -506,7 +506,7 @@ class Envelope:
 
     def _check_matured(self, st: _OnlineState, track: Track) -> None:
         pend = st.pending
-        checked, misses = _check_matured(pend.target_t, pend.centres, pend.radii, pend.weight, track.t,
+        checked, misses = _score_matured(pend.target_t, pend.centres, pend.radii, pend.weight, track.t,
                                          track.pos, st.log_f, self.aci_gamma, self.probability,
                                          self.log_f_bounds[0], self.log_f_bounds[1])
         st.checked += checked
@@ -527,7 +527,7 @@ class Envelope:
 
 
 @compiled
-def _check_matured(target_t, centres, radii, weight, t, pos, log_f, gamma, probability, lo, hi):
+def _score_matured(target_t, centres, radii, weight, t, pos, log_f, gamma, probability, lo, hi):
     """Score every pending prediction whose time has come against the track's position
     then (interpolated; ones older than the track are dropped unscored): a miss raises the
     horizon's ``log_f`` by ``gamma·weight·p``, a hit lowers it by ``gamma·weight·(1 - p)``,

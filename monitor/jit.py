@@ -6,7 +6,7 @@ stages (``plugins.kinematics``, the state-aware candidates, ``kalman.arcs``, the
 online check) are therefore plain loops compiled by numba. ``cache=True`` writes the
 machine code beside each module (``__pycache__/*.nbi``, ``*.nbc``; numba falls back to a
 per-user folder where that is not writable), so only the first process after an install
-or a source change compiles (about 20 s here); ``monitor.pipeline.warm_up`` does that, or
+or a source change compiles (about 25 s here); ``monitor.pipeline.warm_up`` does that, or
 loads the cache, before a service serves anyone. ``nogil=True`` lets the MAVSDK and Zenoh
 callback threads run while a kernel does.
 """

@@ -375,6 +375,9 @@ def remaining_table(totals_deg: np.ndarray, floor_deg: float = 10.0) -> np.ndarr
     return out
 
 
+_NO_ORBIT = np.zeros((0, 2))
+
+
 def candidates(track: Track, k: Kinematics, taus: np.ndarray, fade_s: float = 4.0,
                orbit_min_turn_deg: float = 200.0, state: str = "level",
                remaining: dict[str, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -392,8 +395,6 @@ def candidates(track: Track, k: Kinematics, taus: np.ndarray, fade_s: float = 4.
     return _candidate_paths(k.p0, k.v, k.speed_h, omega, k.omega_recent, k.omega_now, trend_omega(k),
                             k.a_long, taus, fade_s, rest_s, orbit, orbit_rest)
 
-
-_NO_ORBIT = np.zeros((0, 2))
 
 
 @compiled
