@@ -59,6 +59,7 @@ from collections import deque
 
 import numpy as np
 
+from .jit import compiled
 from .track import COL, Track
 
 WINDOW_S = 4.0
@@ -198,45 +199,52 @@ def _first_after(t: np.ndarray, value: float) -> int:
     return i
 
 
-def _position_signals_into(pos: np.ndarray, rel: np.ndarray, tmp: np.ndarray, out: np.ndarray) -> None:
-    """``position_signals(pos, pos[-1] - pos[-2])`` written into ``out[:, :3]`` (same
-    operations; ``rel`` (W, 3) and ``tmp`` (W,) are scratch)."""
-    np.subtract(pos, pos[0], out=rel)
-    d0, d1 = float(rel[-1, 0]), float(rel[-1, 1])
+@compiled
+def _window_features(block, out):
+    """``window_stats`` of ``position_signals(pos, pos[-1] - pos[-2])`` beside the row
+    signals, for a window ``block`` of ring rows ``[t, e, n, u, 12 row signals]`` (W, 16),
+    written into ``out[:75]`` (compiled: the same arithmetic, in one pass)."""
+    w = block.shape[0]
+    n_sig = block.shape[1] - 1
+    e0, n0, u0 = block[0, 1], block[0, 2], block[0, 3]
+    d0, d1 = block[w - 1, 1] - e0, block[w - 1, 2] - n0
     length = math.hypot(d0, d1)
     if length < 1.0:
-        hint = (pos[-1] - pos[-2]) if len(pos) > 1 else (1.0, 0.0)
-        d0, d1 = float(hint[0]), float(hint[1])
+        if w > 1:
+            d0, d1 = block[w - 1, 1] - block[w - 2, 1], block[w - 1, 2] - block[w - 2, 2]
+        else:
+            d0, d1 = 1.0, 0.0
         length = math.hypot(d0, d1)
         if length < 1e-6:
             d0, d1, length = 1.0, 0.0, 1.0
     ux, uy = d0 / length, d1 / length
-    e, n = rel[:, 0], rel[:, 1]
-    along, across = out[:, 0], out[:, 1]
-    np.multiply(e, ux, out=along)
-    np.multiply(n, uy, out=tmp)
-    along += tmp
-    np.multiply(n, ux, out=across)
-    np.multiply(e, uy, out=tmp)
-    across -= tmp
-    np.abs(across, out=across)
-    out[:, 2] = rel[:, 2]
-
-
-def _window_stats_into(signals: np.ndarray, out: np.ndarray) -> None:
-    """``window_stats(signals)`` written into ``out`` (S, 5), the same reductions."""
-    n = len(signals)
-    mx = np.maximum.reduce(signals, axis=0)
-    mn = np.minimum.reduce(signals, axis=0)
-    mean = np.add.reduce(signals, axis=0)
-    mean /= n                                   # = signals.mean(axis=0)
-    centred = signals - mean
-    out[:, 0] = mean
-    out[:, 1] = np.einsum("ij,ij->j", centred, centred)
-    out[:, 1] /= n
-    out[:, 2] = mx
-    out[:, 3] = mn
-    np.subtract(mx, mn, out=out[:, 4])
+    sig = np.empty((w, n_sig))
+    for i in range(w):
+        e, n = block[i, 1] - e0, block[i, 2] - n0
+        sig[i, 0] = e * ux + n * uy
+        sig[i, 1] = abs(n * ux - e * uy)
+        sig[i, 2] = block[i, 3] - u0
+        for j in range(3, n_sig):
+            sig[i, j] = block[i, j + 1]
+    for j in range(n_sig):
+        total, mx, mn = 0.0, sig[0, j], sig[0, j]
+        for i in range(w):
+            v = sig[i, j]
+            total += v
+            if not v <= mx:  # larger, or NaN (which then stays, as in np.maximum)
+                mx = v if mx == mx else mx
+            if not v >= mn:
+                mn = v if mn == mn else mn
+        mean = total / w
+        ss = 0.0
+        for i in range(w):
+            c = sig[i, j] - mean
+            ss += c * c
+        out[5 * j] = mean
+        out[5 * j + 1] = ss / w
+        out[5 * j + 2] = mx
+        out[5 * j + 3] = mn
+        out[5 * j + 4] = mx - mn
 
 
 def window_stats(signals: np.ndarray) -> np.ndarray:
@@ -363,10 +371,6 @@ class FeatureExtractor:
         self._att_est = None      # formula (4) state
         self._att_hist: deque[np.ndarray] = deque(maxlen=64)
         self._att_missing = False
-        # Scratch arrays of ``_vector`` (the window's signals, positions relative to its start).
-        self._sig = np.empty((_RING_ROWS, len(SIGNALS)))
-        self._rel = np.empty((_RING_ROWS, 3))
-        self._tmp = np.empty(_RING_ROWS)
 
     def _attitude(self, row: np.ndarray, step_s: float) -> np.ndarray:
         """Row with its missing attitude filled by formula (4), integrating the gyro from
@@ -453,15 +457,9 @@ class FeatureExtractor:
         return self._vector()
 
     def _vector(self) -> np.ndarray:
-        """``window_stats`` of ``position_signals`` beside the row signals, plus
-        ``turned_deg``: the same operations, written into scratch arrays (no stacking)."""
-        block = self._buf[self._begin:self._end]
-        w = len(block)
-        sig = self._sig[:w]
-        sig[:, 3:] = block[:, 4:]
-        _position_signals_into(block[:, 1:4], self._rel[:w], self._tmp[:w], sig)
+        """``window_stats`` of ``position_signals`` beside the row signals, plus ``turned_deg``."""
         out = np.empty(len(FEATURE_NAMES))
-        _window_stats_into(sig, out[:len(PAPER_FEATURES)].reshape(len(SIGNALS), len(STATS)))
+        _window_features(self._buf[self._begin:self._end], out)
         out[len(PAPER_FEATURES)] = self._turn.turned_deg
         return out
 

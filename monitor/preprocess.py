@@ -71,6 +71,7 @@ import numpy as np
 
 from .errors import ConfigError, TelemetryRejected
 from .geo import LocalFrame
+from .jit import compiled
 from .messages import TelemetrySample
 from .track import Track
 
@@ -311,24 +312,25 @@ def _finite(values) -> bool:
     return True
 
 
-def _newton_rows(tn: list[float], rows: list[list[float]], xs) -> list[list[float]]:
-    """``newton_eval(tn, newton_divided_differences(tn, rows), x)`` for each ``x`` in ``xs``,
-    on Python floats: the same operations in the same order (hence the same numbers),
-    without numpy's per-call cost on a 4 × 16 table."""
-    n = len(tn)
-    coef = [list(r) for r in rows]
+@compiled
+def _newton_rows(tn, rows, xs):
+    """``newton_eval(tn, newton_divided_differences(tn, rows), x)`` for each ``x`` in ``xs``
+    ((n,) nodes, (n, C) values, (M,) points → (M, C)): the same operations in the same
+    order, compiled (``monitor.jit``), without numpy's per-call cost on a 4 × 16 table."""
+    n, n_c = rows.shape
+    coef = rows.copy()
     for order in range(1, n):
         for i in range(n - 1, order - 1, -1):
             d = tn[i] - tn[i - order]
-            coef[i] = [(a - b) / d for a, b in zip(coef[i], coef[i - 1])]
-    out = []
-    last = coef[-1]
-    for x in xs:
-        r = last
-        for i in range(n - 2, -1, -1):
-            dx = x - tn[i]
-            r = [v * dx + c for v, c in zip(r, coef[i])]
-        out.append(r if r is not last else list(r))
+            for j in range(n_c):
+                coef[i, j] = (coef[i, j] - coef[i - 1, j]) / d
+    out = np.empty((len(xs), n_c))
+    for k in range(len(xs)):
+        for j in range(n_c):
+            r = coef[n - 1, j]
+            for i in range(n - 2, -1, -1):
+                r = r * (xs[k] - tn[i]) + coef[i, j]
+            out[k, j] = r
     return out
 
 
@@ -716,14 +718,14 @@ class StreamingPreprocessor:
             return [raws[newest].tolist()]
         lo = max(0, newest - NODE_HISTORY)
         idx = [lo + i for i in choose_nodes(times[lo:], newest - lo, 4)]
-        tn = [times[i] for i in idx]
-        yn = [raws[i].tolist() for i in idx]
+        yn = np.array([raws[i] for i in idx])
         if len(idx) == 1:
-            out = [list(yn[0]) for _ in grid_t]
+            out = [yn[0].tolist() for _ in grid_t]
         else:
-            t0 = tn[0]
-            out = _newton_rows(tn, yn, [g if g < t0 else t0 for g in grid_t])
-        if all(_finite(y) for y in yn):
+            t0 = times[idx[0]]
+            out = _newton_rows(np.array([times[i] for i in idx]), yn,
+                               np.array([g if g < t0 else t0 for g in grid_t])).tolist()
+        if np.isfinite(yn).all():
             return out  # no blank value among the nodes (the usual case)
         for a, b in _GROUPS.values():
             n_finite = sum(1 for y in yn if math.isfinite(y[a]))

@@ -43,6 +43,7 @@ import numpy as np
 
 from monitor.errors import ConfigError, ModelFileError
 from monitor.features import EXTRA_FEATURES, FEATURE_NAMES, PAPER_FEATURES, FeatureExtractor
+from monitor.jit import compiled
 from monitor.messages import FLIGHT_STATES
 from monitor.track import Track
 
@@ -65,6 +66,18 @@ def header_path(npz_path: str | os.PathLike) -> Path:
     return Path(npz_path).with_suffix(".json")
 
 
+@compiled
+def _rbf_decision(sv, sv_sq, coef, intercept, gamma, x, x_sq):
+    """``coef · exp(−γ·max(‖sv‖² − 2 sv·x + ‖x‖², 0)) + intercept`` (compiled: ``monitor.jit``)."""
+    f = intercept
+    for i in range(sv.shape[0]):
+        dot = 0.0
+        for k in range(sv.shape[1]):
+            dot += sv[i, k] * x[k]
+        f += coef[i] * math.exp(-gamma * max(sv_sq[i] - 2.0 * dot + x_sq, 0.0))
+    return f
+
+
 @dataclass(frozen=True)
 class PairSvm:
     """One binary RBF SVM: ``f(x) = coef · exp(−γ‖x − sv‖²) + intercept``."""
@@ -79,15 +92,8 @@ class PairSvm:
 
     def decision(self, x: np.ndarray, x_sq: float | None = None) -> float:
         """``f(x)``; ``x_sq`` is ``float(x @ x)`` when the caller already has it."""
-        # In place, in the order of ``sv_sq − 2·(sv·x) + ‖x‖²`` (same numbers, fewer arrays).
-        d2 = self.sv @ x
-        d2 *= 2.0
-        np.subtract(self.sv_sq, d2, out=d2)
-        d2 += float(x @ x) if x_sq is None else x_sq
-        np.maximum(d2, 0.0, out=d2)
-        d2 *= -self.gamma
-        np.exp(d2, out=d2)
-        return float(self.coef @ d2 + self.intercept)
+        return _rbf_decision(self.sv, self.sv_sq, self.coef, self.intercept, self.gamma, x,
+                             float(x @ x) if x_sq is None else x_sq)
 
     def decision_batch(self, x: np.ndarray) -> np.ndarray:
         d2 = self.sv_sq[None, :] - 2.0 * (x @ self.sv.T) + np.sum(x * x, axis=1)[:, None]

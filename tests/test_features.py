@@ -72,23 +72,21 @@ def test_window_stats_by_hand():
     assert window_stats(sig) == pytest.approx([2, 2 / 3, 3, 1, 2, 20, 200 / 3, 30, 10, 20])
 
 
-def test_incremental_window_statistics_are_the_batch_ones_exactly():
-    """``FeatureExtractor``'s in-place statistics are ``window_stats`` of
-    ``position_signals`` bit for bit (the same reductions in the same order)."""
-    from monitor.features import _position_signals_into, _window_stats_into
+def test_compiled_window_statistics_are_the_batch_ones():
+    """``FeatureExtractor``'s compiled statistics are ``window_stats`` of
+    ``position_signals`` beside the row signals (to rounding), a NaN signal included."""
+    from monitor.features import _window_features
 
     rng = np.random.default_rng(3)
     for w, scale in ((41, 30.0), (9, 0.2), (2, 5.0)):
         pos = np.cumsum(rng.normal(0, scale, (w, 3)), axis=0)
         rows = rng.normal(0, 3.0, (w, 12))
-        sig = np.empty((w, 15))
-        sig[:, 3:] = rows
-        _position_signals_into(pos, np.empty((w, 3)), np.empty(w), sig)
+        rows[w // 2, 4] = np.nan
+        block = np.concatenate([np.arange(w)[:, None] * 0.1, pos, rows], axis=1)
+        out = np.empty(76)
+        _window_features(block, out)
         full = np.concatenate([position_signals(pos, pos[-1] - pos[-2]), rows], axis=1)
-        assert np.array_equal(sig, full)
-        out = np.empty((15, 5))
-        _window_stats_into(sig, out)
-        assert np.array_equal(out.reshape(-1), window_stats(full))
+        np.testing.assert_allclose(out[:75], window_stats(full), rtol=1e-12, atol=1e-12)
 
 
 def test_row_signals_by_hand():

@@ -10,18 +10,17 @@ import textwrap
 from .conftest import ROOT
 
 PROBE = textwrap.dedent("""
-    import json
+    import json, sys
     from numba.core.registry import CPUDispatcher
-    import monitor.envelope, plugins.kalman, plugins.kinematics, plugins.state_aware
     from monitor import config
     from monitor.convert import samples_from_mavlink
     from monitor.pipeline import VehiclePipeline, warm_up
     from monitor.sim import SimSpec, simulate
 
-    def signatures():
-        return {f"{m.__name__}.{name}": len(d.signatures)
-                for m in (monitor.envelope, plugins.kalman, plugins.kinematics, plugins.state_aware)
-                for name, d in vars(m).items() if isinstance(d, CPUDispatcher)}
+    def signatures():  # of every kernel of the project's modules loaded so far
+        return {f"{name}.{attr}": len(d.signatures)
+                for name, m in list(sys.modules.items()) if name.split(".")[0] in ("monitor", "plugins", "alerts")
+                for attr, d in vars(m).items() if isinstance(d, CPUDispatcher)}
 
     cfg = config.load(None)
     warm_up(cfg)
@@ -43,6 +42,7 @@ def test_warm_up_leaves_nothing_to_compile_for_a_flight():
     run = subprocess.run([sys.executable, "-c", PROBE], cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert run.returncode == 0, run.stderr[-2000:]
     out = json.loads(run.stdout.strip().splitlines()[-1])
-    assert out["before"]["plugins.kinematics._kinematics"] >= 1
-    assert out["before"]["plugins.state_aware._orbit"] >= 1
+    for kernel in ("plugins.kinematics._kinematics", "plugins.state_aware._orbit", "monitor.envelope._score_matured",
+                   "monitor.preprocess._newton_rows", "monitor.features._window_features", "plugins.dagsvm._rbf_decision"):
+        assert out["before"][kernel] >= 1, kernel
     assert out["after"] == out["before"]

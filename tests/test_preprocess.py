@@ -57,8 +57,8 @@ def test_newton_vector_channels():
        st.lists(st.floats(-1e4, 1e4), min_size=16, max_size=16),
        st.floats(-0.5, 0.2))
 def test_streaming_newton_is_the_numpy_table_exactly(gaps, base, offset):
-    """The per-update Python-float Newton of the streaming class gives the very same
-    numbers as ``newton_eval(newton_divided_differences(...))``."""
+    """The compiled per-update Newton of the streaming class gives the very same numbers as
+    ``newton_eval(newton_divided_differences(...))``."""
     from monitor.preprocess import _newton_rows
 
     t = (100.0 + np.concatenate([[0.0], np.cumsum(gaps)]))[::-1].tolist()  # newest first
@@ -66,7 +66,7 @@ def test_streaming_newton_is_the_numpy_table_exactly(gaps, base, offset):
     y[-1, 9] = np.nan  # a blank value propagates the same way
     x = [t[0] + offset, t[0]]
     expected = newton_eval(t, newton_divided_differences(t, y), np.array(x))
-    assert np.array_equal(np.array(_newton_rows(t, y.tolist(), x)), expected, equal_nan=True)
+    assert np.array_equal(_newton_rows(np.array(t), y, np.array(x)), expected, equal_nan=True)
 
 
 @settings(max_examples=50, deadline=None)
