@@ -8,8 +8,10 @@ are therefore plain loops compiled by numba. ``cache=True`` writes the
 machine code beside each module (``__pycache__/*.nbi``, ``*.nbc``; numba falls back to a
 per-user folder where that is not writable), so only the first process after an install
 or a source change compiles (about 25 s here); ``monitor.pipeline.warm_up`` does that, or
-loads the cache, before a service serves anyone. ``nogil=True`` lets the MAVSDK and Zenoh
-callback threads run while a kernel does.
+loads the cache, before a service serves anyone. The cache is keyed on each module's source,
+not on the options below: after changing them, delete ``__pycache__/*.nb[ic]``. ``nogil=True``
+lets the UDP reader and MAVSDK's callback thread run while a kernel does (kept with the GIL, one
+100-vehicle worker left 14–17 % of the updates queued upstream of its inboxes: README, Speed).
 """
 
 from numba import njit
