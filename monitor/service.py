@@ -109,9 +109,9 @@ class Service:
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
         self._loop = loop
+        log.info("preparing the numeric core (the first run after an install compiles it, about 25 s)")
         took = warm_up(self.cfg)  # before any vehicle's update waits on a compiler
-        log.log(logging.WARNING if took > 5.0 else logging.DEBUG,
-                "numeric core ready in %.1f s%s", took, " (compiled: once after an install)" if took > 5.0 else "")
+        log.info("numeric core ready in %.1f s", took)
         try:
             self.bus = Bus(self.cfg.zenoh, self.cfg.zenoh.worker_id or None)
             if self.cfg.database.path:
