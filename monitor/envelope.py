@@ -94,28 +94,26 @@ ACI_TIME_UNIT_S = 0.1
 
 
 # ----------------------------------------------------------------------------- geometry
-def travel_normals(p_now: np.ndarray, centres: np.ndarray,
-                   fallback: np.ndarray | None = None) -> np.ndarray:
+@compiled
+def travel_normals(p_now, centres):
     """Unit normals of formula (18): the direction from each predicted point's predecessor
     (``p_now`` for the first) to it. Where the path does not move (hover), the previous
-    normal is kept, and before any movement ``fallback`` (default up, a horizontal circle)."""
-    centres = np.asarray(centres, dtype=float)
-    prev = np.vstack([np.asarray(p_now, dtype=float)[None, :], centres[:-1]])
-    d = centres - prev
-    norm = np.linalg.norm(d, axis=1)
-    out = np.empty_like(d)
-    last = np.array([0.0, 0.0, 1.0]) if fallback is None else np.asarray(fallback, float)
-    moving = norm > 1e-6
-    if moving.all():
-        return d / norm[:, None]
-    for i in range(len(d)):
-        if moving[i]:
-            last = d[i] / norm[i]
+    normal is kept; points before the first movement take the first travel direction, and
+    a path that never moves gets up (horizontal circles)."""
+    n = len(centres)
+    out = np.empty((n, 3))
+    last = np.array([0.0, 0.0, 1.0])
+    first_moving = -1
+    for i in range(n):
+        d = centres[i] - (p_now if i == 0 else centres[i - 1])
+        norm = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        if norm > 1e-6:
+            last = d / norm
+            if first_moving < 0:
+                first_moving = i
         out[i] = last
-    # Points before the first movement take the first travel direction, if there is one.
-    if moving.any() and not moving[0]:
-        first = int(np.argmax(moving))
-        out[:first] = out[first]
+    for i in range(max(first_moving, 0)):
+        out[i] = out[first_moving]
     return out
 
 
@@ -476,8 +474,8 @@ class Envelope:
 
     def normals(self, track: Track, path: PredictedPath) -> np.ndarray:
         """(H, 3) unit directions of travel at each predicted point (formula (18))."""
-        p_now = track.pos[-1] if len(track) else np.asarray(path.centres_enu_m)[0]
-        return travel_normals(p_now, path.centres_enu_m)
+        centres = np.asarray(path.centres_enu_m, dtype=float)
+        return travel_normals(track.pos[-1] if len(track) else centres[0], centres)
 
     def circles(self, track: Track, path: PredictedPath, radii: np.ndarray, n: int = 24) -> np.ndarray:
         """(H, n, 3) points of every circle of the tube, for plotting (Algorithm 2)."""

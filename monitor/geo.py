@@ -40,6 +40,11 @@ class LocalFrame:
         m = WGS84_A_M * (1.0 - WGS84_E2) / (1.0 - WGS84_E2 * s2) ** 1.5
         object.__setattr__(self, "_radii", (m, n * math.cos(phi)))
 
+    @property
+    def radii_m(self) -> tuple[float, float]:
+        """Meridional radius M and N·cos(lat0) at the origin (m per radian of latitude, longitude)."""
+        return self._radii
+
     def to_enu(self, lat_deg, lon_deg, alt_m):
         """ENU metres of geodetic points (scalars or arrays broadcast together)."""
         m, ncos = self._radii

@@ -25,6 +25,7 @@ from .config import Config
 from .envelope import UNBIASED_F_BOUNDS, UNBIASED_SIGMA_M, Envelope
 from .errors import MonitorError, TelemetryRejected
 from .geo import LocalFrame
+from .jit import compiled
 from .messages import Alert, Prediction, StateEstimate, TelemetrySample
 from .preprocess import StreamingPreprocessor
 from .protocols import PredictedPath
@@ -39,8 +40,6 @@ TRACK_CAPACITY = 600
     COL[c] for c in ("t_s", "e_m", "n_m", "u_m", "ve_m_s", "vn_m_s", "vu_m_s", "roll_rad",
                      "pitch_rad", "yaw_rad", "press_hpa", "gyro_x_rad_s", "gyro_y_rad_s",
                      "gyro_z_rad_s", "acc_x_m_s2", "acc_y_m_s2", "acc_z_m_s2"))
-#: ``np.round`` multiplies by 10**decimals, rounds half to even and divides back.
-_ROUND_SCALE = np.array([[1e8], [1e8], [1e2], [1e2]])
 
 
 @dataclass(frozen=True, slots=True)
@@ -149,16 +148,16 @@ class VehiclePipeline:
     def _prediction(self, t: float, state_name: str, path: PredictedPath, radii: np.ndarray,
                     normals: np.ndarray) -> Prediction:
         """The Prediction message: geodetic centres and radii rounded (lat/lon 8 decimals,
-        altitude and radii 2, normals 4) as ``np.round`` does, on one array at once."""
-        c = path.centres_enu_m
-        lat, lon, alt = self.frame.to_geodetic(c[:, 0], c[:, 1], c[:, 2])
-        geo = np.stack([lat, lon, alt, np.broadcast_to(radii, lat.shape)]) * _ROUND_SCALE
-        lat_l, lon_l, alt_l, radii_l = (np.rint(geo) / _ROUND_SCALE).tolist()
+        altitude and radii 2, normals 4) as ``np.round`` does."""
+        f = self.frame
+        geo, rounded_normals = _rounded_geodetic(np.asarray(path.centres_enu_m, dtype=float), radii, normals,
+                                                 f.lat0_deg, f.lon0_deg, f.alt0_m, *f.radii_m)
+        lat_l, lon_l, alt_l, radii_l = geo.tolist()
         return Prediction(
             vehicle_id=self.vehicle_id, t_s=t, model=self.model_name, state=state_name,
             horizons_s=tuple(np.asarray(path.horizons_s, dtype=float).tolist()),
             lat_deg=tuple(lat_l), lon_deg=tuple(lon_l), alt_m=tuple(alt_l), radii_m=tuple(radii_l),
-            normals_enu=tuple(map(tuple, np.round(normals, 4).tolist())),
+            normals_enu=tuple(map(tuple, rounded_normals.tolist())),
             probability=self.cfg.pipeline.probability,
         )
 
@@ -170,6 +169,25 @@ class VehiclePipeline:
             v[_GX], v[_GY], v[_GZ], v[_AX], v[_AY], v[_AZ],
             raw.time_boot_s, raw.received_t_s,
         )
+
+
+@compiled
+def _rounded_geodetic(centres, radii, normals, lat0, lon0, alt0, m, ncos):
+    """A Prediction's numbers, rounded as ``np.round`` does (times 10**decimals, half to even,
+    divided back): (4, H) latitude, longitude (8 decimals; ``LocalFrame.to_geodetic``),
+    altitude and radius (2), and (H, 3) normals (4)."""
+    geo = np.empty((4, len(centres)))
+    out = np.empty((len(centres), 3))
+    for i in range(len(centres)):
+        lat = lat0 + math.degrees(centres[i, 1] / m)
+        lon = (lon0 + math.degrees(centres[i, 0] / ncos) + 180.0) % 360.0 - 180.0
+        geo[0, i] = np.rint(lat * 1e8) / 1e8
+        geo[1, i] = np.rint(lon * 1e8) / 1e8
+        geo[2, i] = np.rint((centres[i, 2] + alt0) * 1e2) / 1e2
+        geo[3, i] = np.rint(radii[i] * 1e2) / 1e2
+        for c in range(3):
+            out[i, c] = np.rint(normals[i, c] * 1e4) / 1e4
+    return geo, out
 
 
 def warm_up(cfg: Config) -> float:
