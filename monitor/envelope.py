@@ -533,13 +533,11 @@ def _score_matured(target_t, centres, radii, weight, t, pos, log_f, gamma, proba
     t_now, t_first = t[-1] + 1e-5, t[0]
     step = np.zeros(len(log_f))
     checked = misses = 0
-    any_matured = False
     for i in range(target_t.shape[0]):
         for h in range(target_t.shape[1]):
             target = target_t[i, h]
             if not target <= t_now:
                 continue
-            any_matured = True
             target_t[i, h] = np.inf
             if target < t_first:
                 continue
@@ -551,7 +549,6 @@ def _score_matured(target_t, centres, radii, weight, t, pos, log_f, gamma, proba
             step[h] += weight[i] * (miss - (1.0 - probability))
             checked += 1
             misses += int(miss)
-    if any_matured:
-        for h in range(len(log_f)):
-            log_f[h] = min(max(log_f[h] + gamma * step[h], lo), hi)
+    for h in range(len(log_f)):  # log_f is within [lo, hi]: a zero step leaves it
+        log_f[h] = min(max(log_f[h] + gamma * step[h], lo), hi)
     return checked, misses

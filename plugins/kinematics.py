@@ -110,6 +110,39 @@ def _solve(g, b):
 
 
 @compiled
+def _vander(x, k):
+    """(n, k) design ``[1, x, x², …]`` of ``x``."""
+    a = np.empty((len(x), k))
+    for i in range(len(x)):
+        pw = 1.0
+        for j in range(k):
+            a[i, j] = pw
+            pw *= x[i]
+    return a
+
+
+@compiled
+def _normal_equations(a, w, y, ridge):
+    """``(AᵀWA + ridge·I, AᵀWy)`` of an (n, k) design ``a``, weights (n,) (rows of weight 0
+    are skipped) and (n, m) targets ``y``."""
+    n, k = a.shape
+    g = np.zeros((k, k))
+    rhs = np.zeros((k, y.shape[1]))
+    for i in range(n):
+        if w[i] == 0.0:
+            continue
+        for p in range(k):
+            wa = w[i] * a[i, p]
+            for q in range(k):
+                g[p, q] += wa * a[i, q]
+            for c in range(y.shape[1]):
+                rhs[p, c] += wa * y[i, c]
+    for p in range(k):
+        g[p, p] += ridge
+    return g, rhs
+
+
+@compiled
 def unwrap(p):
     """``np.unwrap`` (period 2π) of a 1-D array."""
     out = p.astype(np.float64)
@@ -146,21 +179,9 @@ def weighted_polyfit(x, y, w, degree):
             sxy += w[i] * dx * (y[i] - my)
         b = sxy / sxx if sxx > 0 else 0.0
         return np.array([my - b * mx, b])
-    k = degree + 1
-    g = np.zeros((k, k))
-    rhs = np.zeros((k, 1))
-    for i in range(len(x)):
-        pw = 1.0
-        row = np.empty(k)
-        for j in range(k):
-            row[j] = pw
-            pw *= x[i]
-        for a in range(k):
-            rhs[a, 0] += w[i] * row[a] * y[i]
-            for c in range(k):
-                g[a, c] += w[i] * row[a] * row[c]
-    for a in range(k):
-        g[a, a] += 1e-12
+    y2 = np.empty((len(y), 1))
+    y2[:, 0] = y
+    g, rhs = _normal_equations(_vander(x, degree + 1), w, y2, 1e-12)
     return _solve(g, rhs)[:, 0].copy()
 
 
@@ -174,12 +195,7 @@ def robust_poly_fit(t, pos, degree=2, min_threshold_m=3.0, passes=2):
     the RMS radial residual of the kept points."""
     n = len(t)
     k = degree + 1
-    a = np.empty((n, k))
-    for i in range(n):
-        pw = 1.0
-        for j in range(k):
-            a[i, j] = pw
-            pw *= t[i]
+    a = _vander(t, k)
     keep = np.ones(n, dtype=np.bool_)
     coef = np.zeros((k, 3))
     resid = 1.0
@@ -191,17 +207,7 @@ def robust_poly_fit(t, pos, degree=2, min_threshold_m=3.0, passes=2):
                 nk += 1
         if nk < degree + 2:
             break
-        g = np.zeros((k, k))
-        rhs = np.zeros((k, 3))
-        for i in range(n):
-            if keep[i]:
-                for p in range(k):
-                    for q in range(k):
-                        g[p, q] += a[i, p] * a[i, q]
-                    for c in range(3):
-                        rhs[p, c] += a[i, p] * pos[i, c]
-        for p in range(k):
-            g[p, p] += 1e-12
+        g, rhs = _normal_equations(a, keep.astype(np.float64), pos, 1e-12)
         coef = _solve(g, rhs)
         all_kept = nk == n
         rk = np.empty(nk)
@@ -363,6 +369,8 @@ def arc_fit(tc, pos_h, omega, iterations=3, max_turn_rate=math.radians(MAX_TURN_
     x = np.zeros(5)
     jac = np.zeros((2 * n, 5))
     y = np.empty(2 * n)
+    resid = np.empty((2 * n, 1))
+    ones = np.ones(2 * n)
     for i in range(n):
         jac[i, 0] = 1.0
         jac[n + i, 1] = 1.0
@@ -383,19 +391,13 @@ def arc_fit(tc, pos_h, omega, iterations=3, max_turn_rate=math.radians(MAX_TURN_
                 jac[n + i, 4] = db[i] * x[2] + da[i] * x[3]
         # Normal equations of the linear problem (p₀, v₀ at this ω; it 0) or of the
         # Gauss–Newton step in all five (the residual of the linear part at x).
-        g = np.zeros((k, k))
-        rhs = np.zeros((k, 1))
         for i in range(2 * n):
             ri = y[i]
             if it > 0:
                 for p in range(4):
                     ri -= jac[i, p] * x[p]
-            for p in range(k):
-                rhs[p, 0] += jac[i, p] * ri
-                for q in range(k):
-                    g[p, q] += jac[i, p] * jac[i, q]
-        for p in range(k):
-            g[p, p] += 1e-9
+            resid[i, 0] = ri
+        g, rhs = _normal_equations(jac[:, :k], ones, resid, 1e-9)
         sol = _solve(g, rhs)[:, 0]
         if it == 0:
             x[:4] = sol
