@@ -8,7 +8,8 @@ processed per second (position updates that reached a pipeline, against those se
 receipt-to-publish latency p50 / p99 (measured inside the service
 from the moment a sample was received to the moment its prediction was put on Zenoh),
 MAVSDK callback drops, inbox drops and datagrams the kernel dropped for a full socket
-buffer, CPU (cores used, summed over workers) and peak RSS.
+buffer, CPU (cores used, summed over workers and their history-writer processes) and
+peak RSS (likewise).
 It prints a table and writes it as JSON. It never fails on a timing.
 """
 
@@ -82,6 +83,40 @@ def _send(datagrams, ports: dict[int, int], stop: threading.Event) -> float:
     return time.monotonic() - start
 
 
+def _tree(p):
+    """A worker and its children (the history writer): the live processes."""
+    import psutil
+
+    try:
+        return [p] + p.children(recursive=True)
+    except psutil.NoSuchProcess:
+        return []
+
+
+def _tree_cpu_s(p) -> float:
+    import psutil
+
+    total = 0.0
+    for q in _tree(p):
+        try:
+            total += sum(q.cpu_times()[:2])
+        except psutil.NoSuchProcess:
+            pass
+    return total
+
+
+def _tree_rss(p) -> int:
+    import psutil
+
+    total = 0
+    for q in _tree(p):
+        try:
+            total += q.memory_info().rss
+        except psutil.NoSuchProcess:
+            pass
+    return total
+
+
 def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
     import psutil
     import zenoh
@@ -127,7 +162,7 @@ def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
         subs.append(s.declare_subscriber("uavmon/vehicle/*/prediction", on_prediction))
     time.sleep(1.0)
     ps = [psutil.Process(p.pid) for p in procs]
-    cpu0 = [sum(p.cpu_times()[:2]) for p in ps]
+    cpu0 = [_tree_cpu_s(p) for p in ps]
     peak_rss = [0] * workers
     stop = threading.Event()
     t_start = time.monotonic()
@@ -136,10 +171,10 @@ def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
     while sender.is_alive():
         sender.join(0.5)
         for i, p in enumerate(ps):
-            peak_rss[i] = max(peak_rss[i], p.memory_info().rss)
+            peak_rss[i] = max(peak_rss[i], _tree_rss(p))
     wall = time.monotonic() - t_start
     time.sleep(1.0)
-    cpu = sum(sum(p.cpu_times()[:2]) - c0 for p, c0 in zip(ps, cpu0))
+    cpu = sum(_tree_cpu_s(p) - c0 for p, c0 in zip(ps, cpu0))
     for p in procs:
         p.send_signal(signal.SIGTERM)
     for p in procs:

@@ -1,0 +1,79 @@
+"""Frames between the service and the child processes it starts (the history writer, the
+MAVLink ingest): a 4-byte little-endian length, then a pickle.
+
+The pipes are the children's stdin and stdout, private to the two processes; nothing from
+outside the service reaches them, so pickles of the project's own messages are safe here
+(model and config files, which do come from outside, are never pickles).
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import struct
+import subprocess
+import sys
+from typing import Any
+
+_HEADER = struct.Struct("<I")
+
+
+def write_frame(fd: int, obj: Any) -> None:
+    """One frame, written whole (blocking)."""
+    data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    view = memoryview(_HEADER.pack(len(data)) + data)
+    while view:
+        view = view[os.write(fd, view):]
+
+
+def _read_exact(fd: int, n: int) -> bytes | None:
+    parts, got = [], 0
+    while got < n:
+        chunk = os.read(fd, n - got)
+        if not chunk:
+            return None
+        parts.append(chunk)
+        got += len(chunk)
+    return b"".join(parts)
+
+
+def read_frame(fd: int) -> Any:
+    """The next frame's object (blocking), or None at the end of the stream."""
+    head = _read_exact(fd, _HEADER.size)
+    if head is None:
+        return None
+    body = _read_exact(fd, _HEADER.unpack(head)[0])
+    return None if body is None else pickle.loads(body)
+
+
+class FrameBuffer:
+    """Reassembles frames from the chunks a non-blocking reader gets."""
+
+    def __init__(self) -> None:
+        self._data = bytearray()
+
+    def feed(self, chunk: bytes) -> list:
+        """The objects of the frames ``chunk`` completed, oldest first."""
+        data = self._data
+        data += chunk
+        out, pos = [], 0
+        while len(data) - pos >= _HEADER.size:
+            (n,) = _HEADER.unpack_from(data, pos)
+            if len(data) - pos - _HEADER.size < n:
+                break
+            start = pos + _HEADER.size
+            out.append(pickle.loads(data[start:start + n]))
+            pos = start + n
+        del data[:pos]
+        return out
+
+
+def spawn(entry: str) -> subprocess.Popen:
+    """``python -c "from monitor.X import Y; Y()"`` with stdin and stdout as pipes, stderr
+    shared, and this checkout of the package importable."""
+    module, _, function = entry.rpartition(".")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        p for p in (root, os.environ.get("PYTHONPATH", "")) if p))
+    return subprocess.Popen([sys.executable, "-c", f"from {module} import {function}; {function}()"],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, close_fds=True)
