@@ -2,7 +2,7 @@
 
 In: MAVLink through ``monitor.ingest`` (one MAVSDK instance, one ``Inbox`` per system).
 Out: the accepted updates on the Zenoh bus (``monitor.bus``), in the history database
-(``monitor.store.StoreWriter``, the one batching writer thread) and, for alerts, through
+(``monitor.store.StoreWriter``, the batching writer process) and, for alerts, through
 the configured sink plugins.
 
 One asyncio task per vehicle drains its inbox, converts at the boundary

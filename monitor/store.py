@@ -33,10 +33,10 @@ preprocess_summary     flight_id, reason, count (PK flight_id, reason): what was
 Every time-series table has an index on ``(flight_id, t)``.
 
 ``HistoryStore`` is synchronous and belongs to one thread. ``StoreWriter`` is the
-service's adapter: a daemon thread that owns the store, fed through a bounded queue by
-non-blocking ``call()``s, flushing every ``batch_size`` rows or ``flush_interval_s``.
-A failed write (disk full, database locked) never reaches the caller: the batch is kept
-for one retry, then dropped and counted.
+service's adapter: a child process that owns the store, fed over a pipe by non-blocking
+``call()``s, flushing every ``batch_size`` rows or ``flush_interval_s``. A failed write
+(disk full, database locked) never reaches the caller: the batch is kept for one retry,
+then dropped and counted.
 """
 
 from __future__ import annotations
@@ -571,6 +571,9 @@ LOG_EVERY_S = 10.0
 #: How often the parent hands what was queued to the writer process (a call with a Future
 #: goes at once).
 SEND_INTERVAL_S = 0.02
+#: How often the writer process tells what it has applied (``pending``) besides after
+#: each flush; and the end.
+REPORT_EVERY_S = 0.2
 class _Ref:
     """Stands, in a call sent to the writer process, for the result of an earlier call
     (the Future of an ``open_flight``)."""
@@ -597,10 +600,8 @@ class StoreWriter:
     ``last_error``, and the service goes on.
 
     Why a process and not a thread: a writer thread shares the interpreter lock with the
-    event loop, and every hand-over between them costs both sides. Measured on 50
-    simulated vehicles' recorded updates (``tests`` show the behaviour, the README the
-    figures): the loop's CPU per update went from 530-700 µs beside a writer thread to
-    377-398 µs beside this process, and the writing itself from 1.3 s to 0.45 s of CPU.
+    event loop, and every hand-over between them costs both sides (the README's "Speed
+    and scale" has the figures).
 
     The pipes carry ``monitor.pipe`` frames. The child ignores SIGINT and SIGTERM (the service's shutdown flushes through it); when the
     service dies, even by SIGKILL, it writes what it had received and exits.
@@ -690,6 +691,11 @@ class StoreWriter:
         """Calls refused (too many pending / not running) plus rows given up after a
         failed write and its retry."""
         return self.refused + self._store_dropped
+
+    @property
+    def pid(self) -> int | None:
+        """The writer process's id while it runs."""
+        return self._proc.pid if self._proc is not None else None
 
     @property
     def pending(self) -> int:
@@ -865,13 +871,22 @@ def _writer_main() -> None:
         except Exception as e:  # noqa: BLE001
             tell(("error", str(e)))
 
-    def report() -> None:
-        tell(("applied", applied, store.written, store.dropped))
+    reported = [0.0, 0]  # when, and what was applied then
+
+    def report(now: bool = True) -> None:
+        """What was applied and written; at most every ``REPORT_EVERY_S`` unless ``now``."""
+        t = time.monotonic()
+        if now or t - reported[0] >= REPORT_EVERY_S:
+            reported[:] = [t, applied]
+            tell(("applied", applied, store.written, store.dropped))
 
     try:
         while True:
-            wait = max(0.0, flush_interval_s - (time.monotonic() - last_flush)) if store.pending else None
-            if select.select([inp], [], [], wait)[0]:
+            now = time.monotonic()
+            waits = [REPORT_EVERY_S - (now - reported[0])] if reported[1] != applied else []
+            if store.pending:
+                waits.append(flush_interval_s - (now - last_flush))
+            if select.select([inp], [], [], max(0.0, min(waits)) if waits else None)[0]:
                 batch = read_frame(inp)
                 if batch is None:  # the end, or the service is gone
                     break
@@ -894,13 +909,15 @@ def _writer_main() -> None:
                         tell(("warning", f"history writer dropped {store.dropped - before} "
                                          "rows after a failed retry"))
                     applied = seq
-                report()
+                report(now=False)
             if store.pending and time.monotonic() - last_flush >= flush_interval_s:
                 guarded(store.flush)
                 last_flush = time.monotonic()
                 report()
             elif not store.pending:
                 last_flush = time.monotonic()
+            if reported[1] != applied:
+                report(now=False)
     finally:
         guarded(store.flush)
         if store.pending:  # the retry of a failed final batch

@@ -458,3 +458,62 @@ def test_schema_version_of_an_empty_database(tmp_path):
     conn = sqlite3.connect(str(tmp_path / "empty.db"))
     assert schema_version(conn) == 0
     conn.close()
+
+
+def test_the_writer_process_ignores_interrupts_and_stop_flushes(db_path):
+    """Ctrl-C and systemd's SIGTERM reach the whole process group; the writer must outlast
+    them so that the service's own shutdown can flush through it."""
+    writer = StoreWriter(db_path, batch_size=500, flush_interval_s=10.0)
+    writer.start()
+    flight = writer.open_flight(1, "live", T0).result(5)
+    os.kill(writer.pid, signal.SIGINT)
+    os.kill(writer.pid, signal.SIGTERM)
+    for i in range(300):
+        writer.call("add_telemetry", flight, sample(T0 + i))
+    writer.stop()
+    assert writer.errors == 0 and writer.dropped == 0
+    assert count(db_path, "telemetry") == 300
+
+
+def _running(pid: int) -> bool:
+    """Alive and not a zombie (an orphan is reaped by whoever adopted it, maybe never)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+ORPHAN_SCRIPT = textwrap.dedent("""
+    import sys, time
+    from monitor.messages import TelemetrySample
+    from monitor.store import StoreWriter
+    writer = StoreWriter(sys.argv[1], batch_size=5000, flush_interval_s=60.0)
+    writer.start()
+    flight = writer.open_flight(1, "live", 0.0).result(5)
+    for i in range(700):
+        writer.call("add_telemetry", flight, TelemetrySample(1, float(i), 47.0, 8.0, 500.0))
+    while writer.pending:  # handed over and applied, not yet written (no flush is due)
+        time.sleep(0.01)
+    print(writer.pid, flush=True)
+    time.sleep(60)
+""")
+
+
+def test_a_killed_service_s_writer_writes_what_it_had_and_exits(db_path, tmp_path):
+    script = tmp_path / "orphan.py"
+    script.write_text(ORPHAN_SCRIPT)
+    proc = subprocess.Popen([sys.executable, str(script), db_path], stdout=subprocess.PIPE,
+                            text=True, cwd=os.getcwd())
+    try:
+        child = int(proc.stdout.readline())
+        assert count(db_path, "telemetry") == 0
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        proc.stdout.close()
+    deadline = time.monotonic() + 10
+    while _running(child) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _running(child), "the writer process outlived the service"
+    assert count(db_path, "telemetry") == 700
