@@ -1,5 +1,5 @@
-"""Frames between the service and the child processes it starts (the history writer, the
-MAVLink ingest): a 4-byte little-endian length, then a pickle.
+"""Frames between the service and the child process it starts (the history writer,
+``monitor.store.StoreWriter``): a 4-byte little-endian length, then a pickle.
 
 The pipes are the children's stdin and stdout, private to the two processes; nothing from
 outside the service reaches them, so pickles of the project's own messages are safe here

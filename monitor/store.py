@@ -574,6 +574,8 @@ SEND_INTERVAL_S = 0.02
 #: How often the writer process tells what it has applied (``pending``) besides after
 #: each flush; and the end.
 REPORT_EVERY_S = 0.2
+
+
 class _Ref:
     """Stands, in a call sent to the writer process, for the result of an earlier call
     (the Future of an ``open_flight``)."""
@@ -582,9 +584,6 @@ class _Ref:
 
     def __init__(self, seq: int):
         self.seq = seq
-
-    def __reduce__(self):
-        return (_Ref, (self.seq,))
 
 
 class StoreWriter:
@@ -603,8 +602,9 @@ class StoreWriter:
     event loop, and every hand-over between them costs both sides (the README's "Speed
     and scale" has the figures).
 
-    The pipes carry ``monitor.pipe`` frames. The child ignores SIGINT and SIGTERM (the service's shutdown flushes through it); when the
-    service dies, even by SIGKILL, it writes what it had received and exits.
+    The pipes carry ``monitor.pipe`` frames. The child ignores SIGINT and SIGTERM (the
+    service's shutdown flushes through it); when the service dies, even by SIGKILL, it
+    writes what it had received and exits.
     """
 
     def __init__(self, path: str, batch_size: int = 500, flush_interval_s: float = 0.5,
@@ -909,7 +909,6 @@ def _writer_main() -> None:
                         tell(("warning", f"history writer dropped {store.dropped - before} "
                                          "rows after a failed retry"))
                     applied = seq
-                report(now=False)
             if store.pending and time.monotonic() - last_flush >= flush_interval_s:
                 guarded(store.flush)
                 last_flush = time.monotonic()
@@ -917,7 +916,7 @@ def _writer_main() -> None:
             elif not store.pending:
                 last_flush = time.monotonic()
             if reported[1] != applied:
-                report(now=False)
+                report(now=False)  # else soon: the select above waits for it
     finally:
         guarded(store.flush)
         if store.pending:  # the retry of a failed final batch

@@ -431,11 +431,15 @@ WRITER_SCRIPT = textwrap.dedent("""
 """)
 
 
-def test_integrity_after_the_writer_process_is_killed_mid_batch(db_path, tmp_path):
-    script = tmp_path / "writer.py"
-    script.write_text(WRITER_SCRIPT)
-    proc = subprocess.Popen([sys.executable, str(script), db_path], stdout=subprocess.PIPE,
+def _start_script(tmp_path, text: str, db_path: str) -> subprocess.Popen:
+    script = tmp_path / "script.py"
+    script.write_text(text)
+    return subprocess.Popen([sys.executable, str(script), db_path], stdout=subprocess.PIPE,
                             text=True, cwd=os.getcwd())
+
+
+def test_integrity_after_the_writer_process_is_killed_mid_batch(db_path, tmp_path):
+    proc = _start_script(tmp_path, WRITER_SCRIPT, db_path)
     try:
         reported = 0
         while reported < 4000:
@@ -501,10 +505,7 @@ ORPHAN_SCRIPT = textwrap.dedent("""
 
 
 def test_a_killed_service_s_writer_writes_what_it_had_and_exits(db_path, tmp_path):
-    script = tmp_path / "orphan.py"
-    script.write_text(ORPHAN_SCRIPT)
-    proc = subprocess.Popen([sys.executable, str(script), db_path], stdout=subprocess.PIPE,
-                            text=True, cwd=os.getcwd())
+    proc = _start_script(tmp_path, ORPHAN_SCRIPT, db_path)
     try:
         child = int(proc.stdout.readline())
         assert count(db_path, "telemetry") == 0

@@ -83,38 +83,29 @@ def _send(datagrams, ports: dict[int, int], stop: threading.Event) -> float:
     return time.monotonic() - start
 
 
-def _tree(p):
-    """A worker and its children (the history writer): the live processes."""
+def _tree_sum(p, measure) -> float:
+    """``measure(process)`` summed over a worker and its children (the history writer)."""
     import psutil
 
     try:
-        return [p] + p.children(recursive=True)
+        procs = [p] + p.children(recursive=True)
     except psutil.NoSuchProcess:
-        return []
-
-
-def _tree_cpu_s(p) -> float:
-    import psutil
-
+        return 0.0
     total = 0.0
-    for q in _tree(p):
+    for q in procs:
         try:
-            total += sum(q.cpu_times()[:2])
+            total += measure(q)
         except psutil.NoSuchProcess:
             pass
     return total
 
 
-def _tree_rss(p) -> int:
-    import psutil
+def _cpu_s(q) -> float:
+    return sum(q.cpu_times()[:2])
 
-    total = 0
-    for q in _tree(p):
-        try:
-            total += q.memory_info().rss
-        except psutil.NoSuchProcess:
-            pass
-    return total
+
+def _rss(q) -> int:
+    return q.memory_info().rss
 
 
 def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
@@ -162,7 +153,7 @@ def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
         subs.append(s.declare_subscriber("uavmon/vehicle/*/prediction", on_prediction))
     time.sleep(1.0)
     ps = [psutil.Process(p.pid) for p in procs]
-    cpu0 = [_tree_cpu_s(p) for p in ps]
+    cpu0 = [_tree_sum(p, _cpu_s) for p in ps]
     peak_rss = [0] * workers
     stop = threading.Event()
     t_start = time.monotonic()
@@ -171,10 +162,10 @@ def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
     while sender.is_alive():
         sender.join(0.5)
         for i, p in enumerate(ps):
-            peak_rss[i] = max(peak_rss[i], _tree_rss(p))
+            peak_rss[i] = max(peak_rss[i], _tree_sum(p, _rss))
     wall = time.monotonic() - t_start
     time.sleep(1.0)
-    cpu = sum(_tree_cpu_s(p) - c0 for p, c0 in zip(ps, cpu0))
+    cpu = sum(_tree_sum(p, _cpu_s) - c0 for p, c0 in zip(ps, cpu0))
     for p in procs:
         p.send_signal(signal.SIGTERM)
     for p in procs:
