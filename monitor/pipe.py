@@ -46,28 +46,6 @@ def read_frame(fd: int) -> Any:
     return None if body is None else pickle.loads(body)
 
 
-class FrameBuffer:
-    """Reassembles frames from the chunks a non-blocking reader gets."""
-
-    def __init__(self) -> None:
-        self._data = bytearray()
-
-    def feed(self, chunk: bytes) -> list:
-        """The objects of the frames ``chunk`` completed, oldest first."""
-        data = self._data
-        data += chunk
-        out, pos = [], 0
-        while len(data) - pos >= _HEADER.size:
-            (n,) = _HEADER.unpack_from(data, pos)
-            if len(data) - pos - _HEADER.size < n:
-                break
-            start = pos + _HEADER.size
-            out.append(pickle.loads(data[start:start + n]))
-            pos = start + n
-        del data[:pos]
-        return out
-
-
 def spawn(entry: str) -> subprocess.Popen:
     """``python -c "from monitor.X import Y; Y()"`` with stdin and stdout as pipes, stderr
     shared, and this checkout of the package importable."""

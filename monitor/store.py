@@ -847,19 +847,20 @@ def _writer_main() -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     inp, out = 0, os.dup(1)
     os.dup2(2, 1)  # a stray print must not corrupt the reports
-    path, batch_size, flush_interval_s, busy_timeout_s, max_size_mb = read_frame(inp)
-    try:
-        store = HistoryStore(path, batch_size, busy_timeout_s=busy_timeout_s, max_size_mb=max_size_mb)
-    except Exception as e:  # noqa: BLE001 - reported to start()
-        write_frame(out, ("open_error", (type(e).__name__, str(e))))
-        return
-    write_frame(out, ("opened",))
 
     def tell(msg: tuple) -> None:
         try:
             write_frame(out, msg)
         except OSError:  # the service is gone: write what was received all the same
             pass
+
+    path, batch_size, flush_interval_s, busy_timeout_s, max_size_mb = read_frame(inp)
+    try:
+        store = HistoryStore(path, batch_size, busy_timeout_s=busy_timeout_s, max_size_mb=max_size_mb)
+    except Exception as e:  # noqa: BLE001 - reported to start()
+        tell(("open_error", (type(e).__name__, str(e))))
+        return
+    tell(("opened",))
 
     results: dict[int, Any] = {}  # seq → result of a call a later call may refer to
     applied = 0
