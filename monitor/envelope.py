@@ -51,6 +51,7 @@ serve one vehicle or many.
 
 from __future__ import annotations
 
+import bisect
 import json
 import math
 import weakref
@@ -205,7 +206,7 @@ def conformal_quantile(scores: np.ndarray, probability: float) -> float:
 
 def dt_bucket(dt_s: float) -> int:
     """Index of the link-rate bucket of a track grid step (``DT_BUCKET_EDGES_S``)."""
-    return int(np.searchsorted(DT_BUCKET_EDGES_S, dt_s, side="left"))
+    return bisect.bisect_left(DT_BUCKET_EDGES_S, dt_s)
 
 
 def grid_step_s(track: Track) -> float:
@@ -400,6 +401,7 @@ class _OnlineState:
 
     def __init__(self, horizons_s: np.ndarray, gamma: float):
         self.horizons_s = np.array(horizons_s, dtype=float)
+        self._seen = None
         self.log_f = np.zeros(len(self.horizons_s))
         self.gamma = gamma
         self.pending = _Pending(size=256, n_h=len(self.horizons_s))
@@ -409,7 +411,12 @@ class _OnlineState:
         self.misses = 0
 
     def matches(self, horizons_s: np.ndarray) -> bool:
-        return len(horizons_s) == len(self.horizons_s) and np.array_equal(horizons_s, self.horizons_s)
+        if horizons_s is self._seen:  # the pipeline passes the same array every update
+            return True
+        same = len(horizons_s) == len(self.horizons_s) and np.array_equal(horizons_s, self.horizons_s)
+        if same:
+            self._seen = horizons_s
+        return same
 
 
 # ----------------------------------------------------------------------------- Envelope

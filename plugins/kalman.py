@@ -111,13 +111,18 @@ def rotation2(angle: float) -> np.ndarray:
     return np.array([[c, -s], [s, c]])
 
 
-def arc_matrix(omega: float, tau: float) -> np.ndarray:
-    """(2, 2) ``∫₀^τ R(ω u) du``: the E–N displacement of a velocity turning at ω for τ s."""
+@compiled
+def arc_ab(omega, tau):
+    """``∫₀^τ R(ω u) du = [[a, −b], [b, a]]`` as (a, b), by its series near ωτ = 0."""
     x = omega * tau
     if abs(x) < 1e-4:
-        a, b = tau * (1.0 - x * x / 6.0), tau * x / 2.0
-    else:
-        a, b = math.sin(x) / omega, (1.0 - math.cos(x)) / omega
+        return tau * (1.0 - x * x / 6.0), tau * x / 2.0
+    return math.sin(x) / omega, (1.0 - math.cos(x)) / omega
+
+
+def arc_matrix(omega: float, tau: float) -> np.ndarray:
+    """(2, 2) ``∫₀^τ R(ω u) du``: the E–N displacement of a velocity turning at ω for τ s."""
+    a, b = arc_ab(float(omega), float(tau))
     return np.array([[a, -b], [b, a]])
 
 
@@ -129,12 +134,7 @@ def arcs(v_h, omegas, taus):
     for k in range(len(omegas)):
         w = omegas[k]
         for h in range(len(taus)):
-            tau = taus[h]
-            x = w * tau
-            if abs(x) < 1e-4:
-                a, b = tau * (1.0 - x * x / 6.0), tau * x / 2.0
-            else:
-                a, b = math.sin(x) / w, (1.0 - math.cos(x)) / w
+            a, b = arc_ab(w, taus[h])
             out[k, h, 0] = a * v_h[0] - b * v_h[1]
             out[k, h, 1] = b * v_h[0] + a * v_h[1]
     return out

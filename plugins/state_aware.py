@@ -337,7 +337,7 @@ def trend_omega(k: Kinematics) -> float:
     (from the roll rate) over ``TREND_TAU_S``, within the course fits' limit
     (``MAX_TURN_RATE_DEG_S``)."""
     w_max = math.radians(MAX_TURN_RATE_DEG_S)
-    return float(np.clip(k.omega_now + TREND_TAU_S * k.omega_dot_now, -w_max, w_max))
+    return min(max(k.omega_now + TREND_TAU_S * k.omega_dot_now, -w_max), w_max)
 
 
 def turning_phase(k: Kinematics) -> int:
