@@ -621,12 +621,9 @@ class StreamingPreprocessor:
         self._ab_pos, self._ab_vel = ab_pos, ab_vel
         vrep = vals[3:6]
         if _finite(vrep):
-            # np.linalg.norm is sqrt(x·x) with BLAS's dot (fused multiply-add): the same
-            # call keeps the numbers identical.
-            d = np.array((vrep[0] - ab_vel[0], vrep[1] - ab_vel[1]))
-            w = np.array(ab_vel[:2])
-            mismatch = math.sqrt(d.dot(d))
-            speed = math.sqrt(w.dot(w))
+            de, dn = vrep[0] - ab_vel[0], vrep[1] - ab_vel[1]
+            mismatch = math.sqrt(de * de + dn * dn)
+            speed = math.sqrt(ab_vel[0] * ab_vel[0] + ab_vel[1] * ab_vel[1])
             tol = 3.0 + 0.3 * speed
             g = 1.0 - math.exp(-dt / 2.0)
             self._vel_mismatch = mismatch if not math.isfinite(self._vel_mismatch) else (

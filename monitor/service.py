@@ -26,6 +26,8 @@ import signal
 import time
 from dataclasses import dataclass, field
 
+import orjson
+
 from . import registry
 from .bus import Bus
 from .config import Config
@@ -203,10 +205,13 @@ class Service:
                 v.counts["non_autopilot_component"] += 1
                 continue
             try:
-                fields = json.loads(fields_json)
-            except ValueError:
-                v.counts["bad_json"] += 1
-                continue
+                fields = orjson.loads(fields_json)
+            except orjson.JSONDecodeError:
+                try:  # NaN or Infinity literals, numbers beyond a double
+                    fields = json.loads(fields_json)
+                except ValueError:
+                    v.counts["bad_json"] += 1
+                    continue
             if name == "HEARTBEAT":
                 if fields.get("autopilot") == MAV_AUTOPILOT_INVALID or fields.get("type") == MAV_TYPE_GCS:
                     if v.is_vehicle is None:

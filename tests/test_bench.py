@@ -53,3 +53,16 @@ def test_bench_predictor_times_the_whole_update_with_pipeline():
                         "--repeat", "1"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "the whole update" in r.stdout and r.stdout.strip().splitlines()[-1].split()[0] == "default"
+
+
+def test_bench_service_load_sends_each_vehicle_at_its_own_phase():
+    from monitor.bench.service import _datagrams
+
+    own, sent = _datagrams(6, 2.0, 10.0, seed=3)
+    same, sent_same = _datagrams(6, 2.0, 10.0, seed=3, synchronized=True)
+    assert sent == sent_same > 0
+    assert sorted((sid, data) for _, sid, data in own) == sorted((sid, data) for _, sid, data in same)
+    assert {round(t * 10.0, 9) % 1.0 for t, _, _ in same} == {0.0}  # all at the tick
+    phases = {sid: round(t % 0.1, 9) for t, sid, _ in own}
+    assert len(set(phases.values())) == 6  # one phase per vehicle, kept from tick to tick
+    assert all(round(t % 0.1, 9) == phases[sid] for t, sid, _ in own)

@@ -2,7 +2,8 @@
 
 For each fleet size it starts ``uavmon run`` worker processes (real MAVSDK, real Zenoh,
 a real SQLite file each; ``--per-worker`` vehicles per worker), replays a pre-generated
-simulator stream to them over UDP in real time at 10 Hz, subscribes to every prediction
+simulator stream to them over UDP in real time at 10 Hz (one datagram per vehicle and tick,
+at the vehicle's own phase, or with ``--synchronized`` all vehicles' at once), subscribes to every prediction
 with a separate Zenoh session, and reports: vehicles served, position updates sent and
 processed per second (position updates that reached a pipeline, against those sent),
 receipt-to-publish latency p50 / p99 (measured inside the service
@@ -28,6 +29,8 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+import numpy as np
+
 from . import write_rows
 
 DEFAULT_SIZES = (1, 10, 50, 100, 200)
@@ -41,6 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, default=10.0, metavar="HZ")
     p.add_argument("--out", default="bench-service.json", metavar="FILE")
     p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--synchronized", action="store_true",
+                   help="every vehicle's telemetry of a tick at the same instant (default: each at "
+                        "its own phase)")
 
 
 def _free_port(kind: int) -> int:
@@ -49,8 +55,13 @@ def _free_port(kind: int) -> int:
         return s.getsockname()[1]
 
 
-def _datagrams(n: int, duration_s: float, rate_hz: float, seed: int):
-    """[(t_offset_s, system_id, bytes)] grouped per vehicle and tick, and position updates sent."""
+def _datagrams(n: int, duration_s: float, rate_hz: float, seed: int, synchronized: bool = False):
+    """[(t_offset_s, system_id, bytes)] grouped per vehicle and tick, and position updates sent.
+
+    A vehicle's datagrams go out at its own phase within the tick (drawn uniformly, seeded),
+    as vehicles on their own clocks send them. ``synchronized``: every vehicle's at the tick
+    itself, all at once (the worst case)."""
+
     from ..sim import SensorSpec, SimSpec, simulate
 
     spec = SimSpec(vehicles=n, seed=seed, duration_s=duration_s + 3.0, rate_hz=rate_hz,
@@ -64,7 +75,11 @@ def _datagrams(n: int, duration_s: float, rate_hz: float, seed: int):
         ticks[(int((t - t0) * rate_hz), sid)] += data
         if data[0] == 0xFD and data[7] == 33 and data[8] == 0 and data[9] == 0:
             positions += 1
-    out = sorted((k / rate_hz, sid, bytes(d)) for (k, sid), d in ticks.items())
+    phase = defaultdict(float)
+    if not synchronized:
+        rng = np.random.default_rng(seed)
+        phase.update({sid: rng.uniform(0.0, 1.0 / rate_hz) for sid in sorted({sid for _, sid in ticks})})
+    out = sorted((k / rate_hz + phase[sid], sid, bytes(d)) for (k, sid), d in ticks.items())
     return out, positions
 
 
@@ -113,7 +128,7 @@ def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
     import zenoh
 
     workers = max(1, math.ceil(n / args.per_worker))
-    datagrams, positions_sent = _datagrams(n, args.duration, args.rate, args.seed)
+    datagrams, positions_sent = _datagrams(n, args.duration, args.rate, args.seed, args.synchronized)
     procs, ports, zports, reports = [], {}, [], []
     for w in range(workers):
         udp, zp = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
