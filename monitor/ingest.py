@@ -25,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import logging
+import math
 import os
 import re
 import select
@@ -45,6 +46,8 @@ log = logging.getLogger("uavmon.ingest")
 #: A second source may take over a system id once its first source is silent this long.
 SOURCE_HANDOVER_S = 3.0
 READ_TIMEOUT_S = 0.2
+#: A UDP link with dense traffic is handed to MAVSDK at most this often (see ``_udp_reader``).
+HOLD_S = 0.005
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)  # Linux
 #: Distinct unknown system ids remembered for the report (beyond: counted only).
 MAX_UNKNOWN_IDS_REPORTED = 64
@@ -202,19 +205,33 @@ class MavlinkIngest:
             ancillary = socket.CMSG_SPACE(4)
         except OSError:
             ancillary = 0
+        fed_at = -math.inf
         while not self._threads_stop.is_set():
+            batch: list[tuple[bytes, str]] = []
             try:
-                data, cmsgs, _flags, addr = sock.recvmsg(65536, ancillary)
+                self._receive(sock, ancillary, link, batch)
+                # Traffic is dense (the last feed was under HOLD_S ago): gather what else
+                # arrives until HOLD_S after it, and hand it all to MAVSDK at once.
+                hold_until = fed_at + HOLD_S
+                while (left := hold_until - time.monotonic()) > 0 and select.select([sock], [], [], left)[0]:
+                    self._receive(sock, ancillary, link, batch)
             except socket.timeout:
-                continue
+                pass
             except OSError as e:
                 if not self._threads_stop.is_set():
                     log.error("udp %s:%d: %s", link.host, link.port, e)
                 return
-            for level, kind, value in cmsgs:
-                if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(value) >= 4:
-                    self.stats[f"udp_buffer_drops:{link.port}"] = int.from_bytes(value[:4], "little")
-            self.feed(data, f"udp:{addr[0]}:{addr[1]}")
+            finally:
+                if batch:
+                    self.feed_datagrams(batch)
+                    fed_at = time.monotonic()
+
+    def _receive(self, sock: socket.socket, ancillary: int, link: Link, batch: list) -> None:
+        data, cmsgs, _flags, addr = sock.recvmsg(65536, ancillary)
+        for level, kind, value in cmsgs:
+            if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(value) >= 4:
+                self.stats[f"udp_buffer_drops:{link.port}"] = int.from_bytes(value[:4], "little")
+        batch.append((data, f"udp:{addr[0]}:{addr[1]}"))
 
     def _tcp_reader(self, link: Link) -> None:
         name, backoff = f"tcp:{link.host}:{link.port}", 0.5
@@ -292,9 +309,25 @@ class MavlinkIngest:
         Any thread (one lock for all links). Returns the incomplete tail (for stream
         links, to prepend to the next read)."""
         with self._feed_lock:
-            return self._feed(data, source, stream)
+            accepted: list[bytes] = []
+            tail = self._feed(data, source, stream, accepted)
+            self._pass(accepted)
+            return tail
 
-    def _feed(self, data: bytes, source: str, stream: bool) -> bytes:
+    def feed_datagrams(self, datagrams: list[tuple[bytes, str]]) -> None:
+        """``feed`` of several ``(datagram, source)`` in a row, one MAVSDK call each: joined
+        into one buffer, MAVSDK's ``raw://`` connection lost some of their messages."""
+        with self._feed_lock:
+            for data, source in datagrams:
+                accepted: list[bytes] = []
+                self._feed(data, source, False, accepted)
+                self._pass(accepted)
+
+    def _pass(self, accepted: list[bytes]) -> None:
+        if accepted and self.mavsdk is not None:
+            self.mavsdk.pass_received_raw_bytes(b"".join(accepted))
+
+    def _feed(self, data: bytes, source: str, stream: bool, accepted: list[bytes]) -> bytes:
         frames, tail, garbage = split_frames(data)
         stats = self.stats
         stats["bytes_received"] += len(data)
@@ -303,7 +336,7 @@ class MavlinkIngest:
         if not stream and tail:
             stats["truncated_frames"] += 1
             tail = b""
-        accepted = []
+        n_accepted = len(accepted)
         now = time.monotonic()
         for frame in frames:
             sid = frame.system_id
@@ -319,9 +352,7 @@ class MavlinkIngest:
                 continue
             self._owner[sid] = (source, now)
             accepted.append(frame.data)
-        stats["frames"] += len(accepted)
-        if accepted and self.mavsdk is not None:
-            self.mavsdk.pass_received_raw_bytes(b"".join(accepted))
+        stats["frames"] += len(accepted) - n_accepted
         return tail
 
     def _admit(self, frame) -> bool:

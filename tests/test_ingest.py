@@ -175,3 +175,27 @@ def test_garbage_truncated_and_bad_crc_never_stop_ingest():
     report, inboxes = asyncio.run(_run(ServiceConfig(mavlink=()), feed))
     assert report["garbage_bytes"] >= 100 and report["truncated_frames"] == 1
     assert 5 not in inboxes and 3 in inboxes
+
+
+def test_dense_udp_traffic_reaches_mavsdk_whole(udp_port):
+    """Datagrams arriving within ``HOLD_S`` of the last hand-over are gathered and handed
+    to MAVSDK in a row: a fleet's interleaved bursts lose nothing."""
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sender.bind(("127.0.0.1", 0))
+    vehicles = range(1, 41)
+
+    async def feed(ingest):
+        for sid in vehicles:  # discovery first: MAVSDK taps a system once it has seen it
+            sender.sendto(burst(sid, 0), ("127.0.0.1", udp_port))
+        await asyncio.sleep(0.5)
+        for k in range(1, 21):
+            for sid in vehicles:
+                sender.sendto(burst(sid, k), ("127.0.0.1", udp_port))
+            await asyncio.sleep(0.004)
+
+    cfg = ServiceConfig(mavlink=(f"udpin://127.0.0.1:{udp_port}",))
+    report, inboxes = asyncio.run(_run(cfg, feed))
+    assert sorted(inboxes) == list(vehicles)
+    for sid, box in inboxes.items():
+        ticks = {json.loads(f)["time_boot_ms"] // 100 for _, _, n, f in box._items if n == "GLOBAL_POSITION_INT"}
+        assert set(range(1, 21)) <= ticks, (sid, sorted(ticks))
