@@ -17,11 +17,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import os
 import socket
 import threading
 import time
+
+import orjson
+
 from . import write_rows
 from .service import _datagrams, _free_port, _send
 
@@ -34,6 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, default=10.0, metavar="HZ")
     p.add_argument("--out", default="bench-ingest.json", metavar="FILE")
     p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--synchronized", action="store_true",
+                   help="every vehicle's telemetry of a tick at the same instant (default: each at "
+                        "its own phase)")
 
 
 def _thread_cpu_s() -> dict[int, float]:
@@ -55,7 +60,7 @@ async def _one_size(n: int, args: argparse.Namespace) -> dict:
     from ..ingest import Inbox, MavlinkIngest
     from .. import ingest as ingest_mod
 
-    datagrams, positions_sent = _datagrams(n, args.duration, args.rate, args.seed)
+    datagrams, positions_sent = _datagrams(n, args.duration, args.rate, args.seed, args.synchronized)
     port = _free_port(socket.SOCK_DGRAM)
     cfg = ServiceConfig(mavlink=(f"udpin://127.0.0.1:{port}",))
     loop = asyncio.get_running_loop()
@@ -66,7 +71,7 @@ async def _one_size(n: int, args: argparse.Namespace) -> dict:
     async def consume(inbox: Inbox) -> None:
         while True:
             for _t, _comp, name, fields_json in await inbox.drain():
-                json.loads(fields_json)
+                orjson.loads(fields_json)  # as the service does
                 decoded[0] += 1
                 positions[0] += name == "GLOBAL_POSITION_INT"
 
