@@ -14,10 +14,12 @@ Before MAVSDK sees a byte, ``monitor.frames`` splits it into frames so that the 
 is kept, the number of tracked system ids is bounded (a burst from hundreds of unknown ids
 is counted, not tracked), and two sources claiming one system id are noticed and reported.
 
-Each link is read by its own thread, so receipt times stay true and MAVSDK keeps being fed
-while the event loop is busy. MAVSDK callbacks only append to an ``Inbox`` (a bounded
-deque: full means counted drops) and, when the consumer sleeps, wake it with
-``loop.call_soon_threadsafe``.
+Each link is read by its own thread, so MAVSDK keeps being fed while the event loop is busy.
+A UDP link with dense traffic (a fleet) is handed over in gulps: what arrives within
+``HOLD_S`` of the last hand-over waits until ``HOLD_S`` after it, so that each of the threads a
+datagram wakes serves several; receipt times are stamped at MAVSDK's delivery, after that.
+MAVSDK callbacks only append to an ``Inbox`` (a bounded deque: full means counted drops) and,
+when the consumer sleeps, wake it with ``loop.call_soon_threadsafe``.
 """
 
 from __future__ import annotations
@@ -193,9 +195,9 @@ class MavlinkIngest:
         thread.start()
         self._threads.append(thread)
 
-    # Each link has its own reader thread, so that receipt times stay true and MAVSDK keeps
-    # being fed even while the event loop is busy; what the pipeline cannot take in time
-    # is dropped, counted, at the bounded inboxes.
+    # Each link has its own reader thread, so that MAVSDK keeps being fed even while the
+    # event loop is busy; what the pipeline cannot take in time is dropped, counted, at the
+    # bounded inboxes.
     def _udp_reader(self, link: Link) -> None:
         sock = self._sockets[-1]
         # Linux counts datagrams dropped for a full receive buffer (SO_RXQ_OVFL): the only
@@ -210,8 +212,8 @@ class MavlinkIngest:
             batch: list[tuple[bytes, str]] = []
             try:
                 self._receive(sock, ancillary, link, batch)
-                # Traffic is dense (the last feed was under HOLD_S ago): gather what else
-                # arrives until HOLD_S after it, and hand it all to MAVSDK at once.
+                # Traffic is dense (the last hand-over was under HOLD_S ago): gather what
+                # else arrives until HOLD_S after it, and hand it all over together.
                 hold_until = fed_at + HOLD_S
                 while (left := hold_until - time.monotonic()) > 0 and select.select([sock], [], [], left)[0]:
                     self._receive(sock, ancillary, link, batch)

@@ -3,8 +3,8 @@
 For each fleet size it starts ``uavmon run`` worker processes (real MAVSDK, real Zenoh,
 a real SQLite file each; ``--per-worker`` vehicles per worker), replays a pre-generated
 simulator stream to them over UDP in real time at 10 Hz (one datagram per vehicle and tick,
-at the vehicle's own phase, or with ``--synchronized`` all vehicles' at once), subscribes to every prediction
-with a separate Zenoh session, and reports: vehicles served, position updates sent and
+at the vehicle's own phase, or with ``--synchronized`` all vehicles' at once), subscribes to
+every prediction with a separate Zenoh session, and reports: vehicles served, position updates sent and
 processed per second (position updates that reached a pipeline, against those sent),
 receipt-to-publish latency p50 / p99 (measured inside the service
 from the moment a sample was received to the moment its prediction was put on Zenoh),
@@ -61,7 +61,6 @@ def _datagrams(n: int, duration_s: float, rate_hz: float, seed: int, synchronize
     A vehicle's datagrams go out at its own phase within the tick (drawn uniformly, seeded),
     as vehicles on their own clocks send them. ``synchronized``: every vehicle's at the tick
     itself, all at once (the worst case)."""
-
     from ..sim import SensorSpec, SimSpec, simulate
 
     spec = SimSpec(vehicles=n, seed=seed, duration_s=duration_s + 3.0, rate_hz=rate_hz,
