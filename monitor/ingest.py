@@ -311,25 +311,16 @@ class MavlinkIngest:
         Any thread (one lock for all links). Returns the incomplete tail (for stream
         links, to prepend to the next read)."""
         with self._feed_lock:
-            accepted: list[bytes] = []
-            tail = self._feed(data, source, stream, accepted)
-            self._pass(accepted)
-            return tail
+            return self._feed(data, source, stream)
 
     def feed_datagrams(self, datagrams: list[tuple[bytes, str]]) -> None:
-        """``feed`` of several ``(datagram, source)`` in a row, one MAVSDK call each: joined
-        into one buffer, MAVSDK's ``raw://`` connection lost some of their messages."""
+        """``feed`` of several ``(datagram, source)`` in a row, still one MAVSDK call each:
+        joined into one buffer, MAVSDK's ``raw://`` connection lost some of their messages."""
         with self._feed_lock:
             for data, source in datagrams:
-                accepted: list[bytes] = []
-                self._feed(data, source, False, accepted)
-                self._pass(accepted)
+                self._feed(data, source, False)
 
-    def _pass(self, accepted: list[bytes]) -> None:
-        if accepted and self.mavsdk is not None:
-            self.mavsdk.pass_received_raw_bytes(b"".join(accepted))
-
-    def _feed(self, data: bytes, source: str, stream: bool, accepted: list[bytes]) -> bytes:
+    def _feed(self, data: bytes, source: str, stream: bool) -> bytes:
         frames, tail, garbage = split_frames(data)
         stats = self.stats
         stats["bytes_received"] += len(data)
@@ -338,7 +329,7 @@ class MavlinkIngest:
         if not stream and tail:
             stats["truncated_frames"] += 1
             tail = b""
-        n_accepted = len(accepted)
+        accepted = []
         now = time.monotonic()
         for frame in frames:
             sid = frame.system_id
@@ -354,7 +345,9 @@ class MavlinkIngest:
                 continue
             self._owner[sid] = (source, now)
             accepted.append(frame.data)
-        stats["frames"] += len(accepted) - n_accepted
+        stats["frames"] += len(accepted)
+        if accepted and self.mavsdk is not None:
+            self.mavsdk.pass_received_raw_bytes(b"".join(accepted))
         return tail
 
     def _admit(self, frame) -> bool:
