@@ -734,22 +734,21 @@ class StoreWriter:
     def _put(self, method: str, args: tuple, future: concurrent.futures.Future | None,
              kwargs: dict | None = None, weight: int = 1) -> None:
         if self._stopping or not self._running:
-            self.refused += weight
+            refusal = "history writer is not running"
+        elif self._last_seq - self._applied >= self.max_pending:
+            refusal = "history writer queue full"
+        else:
+            seq = self._last_seq = next(self._seq)
             if future is not None:
-                future.set_exception(ServiceError("history writer is not running"))
-            return
-        if self._last_seq - self._applied >= self.max_pending:
-            self.refused += weight
+                future.uavmon_seq = seq  # type: ignore[attr-defined]  # for _Ref
+                self._futures[seq] = future
+            self._queue.append((seq, method, args, kwargs, future is not None))
             if future is not None:
-                future.set_exception(ServiceError("history writer queue full"))
+                self._wake.set()  # a Future's call goes at once
             return
-        seq = self._last_seq = next(self._seq)
+        self.refused += weight
         if future is not None:
-            future.uavmon_seq = seq  # type: ignore[attr-defined]  # for _Ref
-            self._futures[seq] = future
-        self._queue.append((seq, method, args, kwargs, future is not None))
-        if future is not None:
-            self._wake.set()
+            future.set_exception(ServiceError(refusal))
 
     # ---- the parent's threads
 
