@@ -40,6 +40,9 @@ class ServiceConfig:
     #: classified, predicted, checked against the fences and published: alerts stay on the
     #: freshest position instead of queueing behind stale ones. Counted as ``coalesced``.
     coalesce_backlog: bool = True
+    #: MAVSDK and the link readers run in a child process (``monitor.ingest_process``), so
+    #: that their threads never take the interpreter lock from the pipeline.
+    ingest_process: bool = True
     #: Seconds between two publications of the status of every vehicle.
     status_interval_s: float = 1.0
     log_level: str = "info"

@@ -95,9 +95,10 @@ class Inbox:
         self.received = 0
         self.last_offer_s = 0.0  # wall time of the newest item offered (liveness)
 
-    def offer(self, item) -> None:
-        """Any thread. Never blocks: a full inbox drops its *oldest* item and counts it,
-        so that a consumer that falls behind sees fresh data, not a growing backlog."""
+    def offer(self, item, in_loop: bool = False) -> None:
+        """Any thread (``in_loop``: the event loop's own). Never blocks: a full inbox drops
+        its *oldest* item and counts it, so that a consumer that falls behind sees fresh
+        data, not a growing backlog."""
         self.received += 1
         self.last_offer_s = item[0]
         if len(self._items) >= self._maxlen:
@@ -109,7 +110,10 @@ class Inbox:
         self._items.append(item)
         if self._waiting:
             self._waiting = False
-            self._loop.call_soon_threadsafe(self._event.set)
+            if in_loop:
+                self._event.set()
+            else:
+                self._loop.call_soon_threadsafe(self._event.set)
 
     async def drain(self) -> list:
         """Everything queued, waiting until there is something."""
@@ -414,6 +418,10 @@ class MavlinkIngest:
             tap.plugin.subscribe_message(name, tap.callback)
         self._local_taps.add(system_id)
         return True
+
+    def dropped(self, system_id: int) -> int:
+        """Items of ``system_id`` dropped before its inbox: none, callbacks offer directly."""
+        return 0
 
     def report(self) -> dict:
         out = dict(self.stats)

@@ -15,13 +15,13 @@ import subprocess
 import sys
 from typing import Any
 
-_HEADER = struct.Struct("<I")
+HEADER = struct.Struct("<I")
 
 
 def write_frame(fd: int, obj: Any) -> None:
     """One frame, written whole (blocking)."""
     data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
-    view = memoryview(_HEADER.pack(len(data)) + data)
+    view = memoryview(HEADER.pack(len(data)) + data)
     while view:
         view = view[os.write(fd, view):]
 
@@ -39,10 +39,10 @@ def _read_exact(fd: int, n: int) -> bytes | None:
 
 def read_frame(fd: int) -> Any:
     """The next frame's object (blocking), or None at the end of the stream."""
-    head = _read_exact(fd, _HEADER.size)
+    head = _read_exact(fd, HEADER.size)
     if head is None:
         return None
-    body = _read_exact(fd, _HEADER.unpack(head)[0])
+    body = _read_exact(fd, HEADER.unpack(head)[0])
     return None if body is None else pickle.loads(body)
 
 

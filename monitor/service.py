@@ -1,6 +1,7 @@
 """``uavmon run``: the asyncio service around the numeric core.
 
-In: MAVLink through ``monitor.ingest`` (one MAVSDK instance, one ``Inbox`` per system).
+In: MAVLink through ``monitor.ingest`` (one MAVSDK instance, one ``Inbox`` per system), run
+in a child process by ``monitor.ingest_process`` unless ``service.ingest_process`` is off.
 Out: the accepted updates on the Zenoh bus (``monitor.bus``), in the history database
 (``monitor.store.StoreWriter``, the batching writer process) and, for alerts, through
 the configured sink plugins.
@@ -34,6 +35,7 @@ from .config import Config
 from .convert import RAW_GPS_FALLBACK_S, TelemetryFuser
 from .errors import MonitorError, TelemetryRejected
 from .ingest import Inbox, MavlinkIngest
+from .ingest_process import IngestProcess
 from .messages import VehicleStatus, encode
 from .pipeline import StepResult, VehiclePipeline, warm_up
 from .protocols import SinkContext
@@ -100,7 +102,8 @@ class Service:
         for group, name in (("uavmon.classifiers", cfg.pipeline.classifier),
                             ("uavmon.predictors", cfg.pipeline.predictor)):
             registry.load(group, name)
-        self.ingest = MavlinkIngest(cfg.service, self._on_system)
+        self.ingest = (IngestProcess if cfg.service.ingest_process else MavlinkIngest)(
+            cfg.service, self._on_system)
         self.bus = None
         self.writer = None
 
@@ -278,7 +281,7 @@ class Service:
         if v.pipeline is not None:
             for k, n in v.pipeline.summary.items():
                 out[k] = out.get(k, 0) + n
-        out["inbox_dropped"] = v.inbox.dropped
+        out["inbox_dropped"] = v.inbox.dropped + self.ingest.dropped(v.system_id)
         return out
 
     def _publish_status(self, v: Vehicle) -> None:

@@ -71,3 +71,19 @@ def test_demo_runs_and_says_where_the_data_went(tmp_path):
     assert "History database:" in r.stdout and str(db) in r.stdout
     con = sqlite3.connect(db)
     assert con.execute("SELECT count(DISTINCT vehicle_id) FROM predictions").fetchone()[0] == 2
+
+
+def test_mavlink_port_in_use_is_one_line(tmp_path):
+    import socket
+
+    from .conftest import free_port
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        port = busy.getsockname()[1]
+        r = uavmon("--log-level", "error", "run", "--mavlink", f"udpin://127.0.0.1:{port}",
+                   "--zenoh-listen", f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}",
+                   "--db", str(tmp_path / "h.db"), "--duration", "5")
+    assert r.returncode == 1, (r.returncode, r.stdout, r.stderr)
+    lines = [l for l in r.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1 and f"cannot listen for MAVLink on udp 127.0.0.1:{port}" in lines[0], r.stderr

@@ -199,3 +199,24 @@ def test_dense_udp_traffic_reaches_mavsdk_whole(udp_port):
     for sid, box in inboxes.items():
         ticks = {json.loads(f)["time_boot_ms"] // 100 for _, _, n, f in box._items if n == "GLOBAL_POSITION_INT"}
         assert set(range(1, 21)) <= ticks, (sid, sorted(ticks))
+
+
+def test_ingest_child_outbox_is_bounded_and_counts_per_vehicle():
+    import os
+
+    from monitor.ingest_process import _Outbox
+    from monitor.pipe import read_frame
+
+    r, w = os.pipe()
+    out = _Outbox(w, maxlen=3)
+    out.send(("report", {}))
+    for i in range(5):
+        out.add((7, (float(i), 1, "ATTITUDE", "{}")))  # nobody writes yet: a stalled parent
+    assert out.dropped == {7: 3} and len(out.items) == 3
+    out.thread.start()
+    out.close()
+    os.close(w)
+    assert read_frame(r) == ("report", {})  # a control message is never dropped
+    assert read_frame(r) == ("items", [(7, (3.0, 1, "ATTITUDE", "{}")), (7, (4.0, 1, "ATTITUDE", "{}"))])
+    assert read_frame(r) is None
+    os.close(r)

@@ -84,19 +84,67 @@ def test_full_database_never_stops_publishing(tmp_path, udp_port):
     assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
 
 
+def _ingest_child(proc, timeout_s: float = 10.0):
+    """The service's MAVSDK ingest process (it starts after the Zenoh session)."""
+    import psutil
+
+    deadline = time.time() + timeout_s
+    while True:
+        children = [c for c in psutil.Process(proc.pid).children()
+                    if "monitor.ingest_process" in " ".join(c.cmdline())]
+        if children or time.time() > deadline:
+            assert len(children) == 1, children
+            return children[0]
+        time.sleep(0.1)
+
+
 def test_sigkill_mid_flight_leaves_a_sound_database(tmp_path, udp_port):
     zport, db = free_port(2), str(tmp_path / "killed.db")
     proc = start_service(udp_port, zport, db)
     session = wait_listening(proc, zport)
     session.close()
+    child = _ingest_child(proc)
     _fly(udp_port, 6.0)
     proc.kill()
     proc.wait(timeout=10)
+    child.wait(timeout=10)  # the ingest process ends with its parent, never orphaned
     con = sqlite3.connect(db)
     assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     rows = con.execute("SELECT count(*) FROM telemetry").fetchone()[0]
     # At most the last batch (flush_interval_s = 0.5 s ≈ 10 updates per vehicle) is lost.
     assert rows >= 2 * 10 * (6.0 - 1.5) - 2 * 10, rows
+
+
+def test_ingest_process_killed_is_started_again_and_flights_continue(tmp_path, udp_port):
+    import signal
+    import threading
+
+    zport, db = free_port(2), str(tmp_path / "child.db")
+    report = tmp_path / "report.json"
+    proc = start_service(udp_port, zport, db, "--report", str(report))
+    session = wait_listening(proc, zport)
+    preds = Collector()
+    sub = session.declare_subscriber("uavmon/vehicle/*/prediction", preds)
+    time.sleep(0.5)
+    sender = threading.Thread(target=_fly, args=(udp_port, 12.0))
+    sender.start()
+    time.sleep(4.0)
+    _ingest_child(proc).send_signal(signal.SIGKILL)
+    killed_at = time.time()
+    sender.join()
+    code, _, out = stop_service(proc)
+    sub.undeclare()
+    session.close()
+    assert code == 0, out
+    assert "the MAVLink ingest process ended" in out
+    with preds.lock:
+        after = {p["vehicle_id"] for _, p, recv in preds.samples if recv > killed_at + 3.0}
+    assert after == {1, 2}, "no predictions after the ingest process was started again"
+    figures = json.loads(report.read_text())
+    assert figures["ingest"]["ingest_process_restarts"] == 1
+    con = sqlite3.connect(db)
+    flights = con.execute("SELECT vehicle_id, count(*) FROM flights GROUP BY vehicle_id").fetchall()
+    assert sorted(flights) == [(1, 1), (2, 1)]  # the same flights continue
 
 
 def test_long_reader_does_not_stall_the_service(tmp_path, udp_port):
@@ -122,7 +170,8 @@ def test_long_reader_does_not_stall_the_service(tmp_path, udp_port):
     assert len(published) > 100 and published <= stored
 
 
-def test_a_stalled_pipeline_drops_counted_per_vehicle_and_recovers(tmp_path, udp_port):
+@pytest.mark.parametrize("ingest_process", [True, False], ids=["ingest-child", "ingest-in-worker"])
+def test_a_stalled_pipeline_drops_counted_per_vehicle_and_recovers(tmp_path, udp_port, ingest_process):
     import asyncio
     import threading
 
@@ -133,7 +182,8 @@ def test_a_stalled_pipeline_drops_counted_per_vehicle_and_recovers(tmp_path, udp
 
     cfg = config_mod.replace(
         config_mod.load(None),
-        service={"mavlink": (f"udpin://127.0.0.1:{udp_port}",), "queue_size": 16},
+        service={"mavlink": (f"udpin://127.0.0.1:{udp_port}",), "queue_size": 16,
+                 "ingest_process": ingest_process},
         zenoh={"listen": (f"tcp/127.0.0.1:{free_port(2)}",)},
         database={"path": str(tmp_path / "stall.db")})
     holder: dict = {}
