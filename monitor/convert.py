@@ -36,10 +36,11 @@ MAX_GYRO_RAD_S = 35.0
 MAX_ACC_M_S2 = 160.0
 
 #: Messages this converter reads; the ingest subscribes to these for every vehicle, and to
-#: ``LOCAL_MESSAGES`` only for one that sends no global position (they cost a callback each).
+#: ``LOCAL_MESSAGES`` only for one that sends no global position (they cost a callback each,
+#: so nothing unread is subscribed: not VFR_HUD, which vehicles send too).
 MESSAGES = (
     "HEARTBEAT", "GLOBAL_POSITION_INT", "GPS_RAW_INT", "ATTITUDE", "SCALED_PRESSURE",
-    "SCALED_IMU", "HIGHRES_IMU", "VFR_HUD", "GPS_GLOBAL_ORIGIN",
+    "SCALED_IMU", "HIGHRES_IMU", "GPS_GLOBAL_ORIGIN",
 )
 LOCAL_MESSAGES = ("LOCAL_POSITION_NED",)
 #: Where positions in a local frame with no known origin are placed (latitude, longitude,
