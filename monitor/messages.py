@@ -184,8 +184,16 @@ def to_wire(message: Any) -> dict[str, Any]:
 
 def encode(message: Any) -> bytes:
     """UTF-8 JSON of ``to_wire(message)`` (compact; orjson, five times faster than the standard
-    library on a prediction, the same values: 58 → 12 µs)."""
-    return orjson.dumps(to_wire(message))
+    library on a prediction, the same values: 58 → 12 µs). orjson itself writes NaN and
+    infinities as null, at any depth, so the fields go to it as they are (a prediction 13 →
+    5 µs); ``to_wire`` is the path for what it refuses."""
+    out: dict[str, Any] = {"schema_version": SCHEMA_VERSION}
+    for attr, key in _wire_names(message.__class__):
+        out[key] = getattr(message, attr)
+    try:
+        return orjson.dumps(out)
+    except TypeError:
+        return orjson.dumps(to_wire(message))
 
 
 def from_wire(kind: str, payload: dict[str, Any]) -> Any:

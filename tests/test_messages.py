@@ -24,3 +24,30 @@ def test_round_trips():
     assert back.id == a.id and math.isnan(back.cleared_t_s)
     st = VehicleStatus(2, 10.0, "lost", 4, {"inbox_dropped": 0})
     assert decode("status", encode(st)) == st
+
+
+def test_encode_is_orjson_of_to_wire_whatever_the_numbers():
+    """``encode`` hands the fields to orjson as they are; it must write what ``to_wire`` cleans."""
+    import orjson
+    from hypothesis import given
+    from hypothesis import strategies as st
+
+    from monitor.messages import to_wire
+
+    floats = st.floats(allow_nan=True, allow_infinity=True)
+
+    @given(floats, st.lists(floats, min_size=1, max_size=4), st.lists(st.tuples(floats, floats, floats),
+                                                                      min_size=1, max_size=3))
+    def check(x, row, rows):
+        n = len(row)
+        messages = [
+            TelemetrySample(1, x, x, x, x, roll_rad=x),
+            Prediction(1, x, "m", "level", tuple(row), tuple(row), tuple(row), tuple(row), tuple(row),
+                       tuple(rows), probability=x),
+            VehicleStatus(1, x, "online", 2, {"a": n}),
+            Alert("1-z-1", 1, x, "warning", "zone", x, x, x, x, x, "msg", 1, 3),
+        ]
+        for m in messages:
+            assert encode(m) == orjson.dumps(to_wire(m))
+
+    check()
