@@ -99,7 +99,10 @@ class IngestProcess:
             end = pos + HEADER.size + n
             if end > size:
                 break
-            self._dispatch(pickle.loads(buf[pos + HEADER.size:end]))
+            try:
+                self._dispatch(pickle.loads(buf[pos + HEADER.size:end]))
+            except Exception:  # noqa: BLE001 - one bad frame must not replay the others
+                log.exception("MAVLink ingest process: a frame could not be handled")
             pos = end
         del buf[:pos]
 
