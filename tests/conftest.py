@@ -16,6 +16,21 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
 
 
+#: Services a test started (``test_service_e2e.start_service``); any still running when the
+#: test ends (it failed before stopping them) are killed, never left behind.
+STARTED: list = []
+
+
+@pytest.fixture(autouse=True)
+def no_service_left_behind():
+    yield
+    while STARTED:
+        proc = STARTED.pop()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+
+
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:
     """A port free on 127.0.0.1 right now (for UDP or TCP)."""
     with socket.socket(socket.AF_INET, kind) as s:

@@ -22,7 +22,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from monitor.sim import SimSpec, send_udp
 
-from .conftest import free_port
+from .conftest import STARTED, free_port
 
 pytestmark = pytest.mark.integration
 
@@ -53,7 +53,9 @@ class Collector:
 def start_service(udp: int, zport: int, db: str, *extra: str) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "monitor.cli", "run", "--mavlink", f"udpin://127.0.0.1:{udp}",
            "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--db", db, *extra]
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    STARTED.append(proc)
+    return proc
 
 
 def wait_listening(proc: subprocess.Popen, zport: int, timeout: float = 20.0) -> zenoh.Session:
