@@ -43,6 +43,11 @@ class ServiceConfig:
     #: MAVSDK and the link readers run in a child process (``monitor.ingest_process``), so
     #: that their threads never take the interpreter lock from the pipeline.
     ingest_process: bool = True
+    #: CPUs for the worker's event loop thread alone (empty: no pinning), and for everything
+    #: else of the worker (its other threads, its MAVSDK and history-writer processes; empty:
+    #: every CPU not in ``loop_cpus``). A loop that no helper preempts answers sooner.
+    loop_cpus: tuple[int, ...] = ()
+    helper_cpus: tuple[int, ...] = ()
     #: Seconds between two publications of the status of every vehicle.
     status_interval_s: float = 1.0
     log_level: str = "info"
@@ -192,6 +197,14 @@ def validate(cfg: Config, where: str = "config") -> Config:
     for sid in cfg.service.allow_system_ids:
         if not 1 <= sid <= 255:
             raise ConfigError(f"{where}: service.allow_system_ids: {sid} is not a MAVLink system id (1-255)")
+    usable = os.sched_getaffinity(0)
+    for key in ("loop_cpus", "helper_cpus"):
+        bad = sorted(set(getattr(cfg.service, key)) - usable)
+        if bad:
+            raise ConfigError(f"{where}: service.{key}: CPU {bad[0]} is not one this process may use "
+                              f"({', '.join(map(str, sorted(usable)))})")
+    if cfg.service.helper_cpus and not cfg.service.loop_cpus:
+        raise ConfigError(f"{where}: service.helper_cpus needs service.loop_cpus")
     if cfg.alerts.raise_m < 1 or cfg.alerts.raise_n < cfg.alerts.raise_m:
         raise ConfigError(f"{where}: alerts.raise_m/raise_n must satisfy 1 <= M <= N")
     return cfg

@@ -419,6 +419,8 @@ class MavlinkIngest:
         self._local_taps.add(system_id)
         return True
 
+    pid = None  # runs in this process
+
     def dropped(self, system_id: int) -> int:
         """Items of ``system_id`` dropped before its inbox: none, callbacks offer directly."""
         return 0

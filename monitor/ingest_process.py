@@ -163,6 +163,11 @@ class IngestProcess:
         await asyncio.to_thread(_close, proc, 2.0)
         self._proc = None
 
+    @property
+    def pid(self) -> int | None:
+        """The child's process id while it runs."""
+        return self._proc.pid if self._proc is not None else None
+
     def dropped(self, system_id: int) -> int:
         """Items of ``system_id`` the child dropped while this process did not read."""
         return self._report.get("forward_dropped", {}).get(system_id, 0)

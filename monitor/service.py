@@ -23,7 +23,9 @@ import concurrent.futures
 import gc
 import json
 import logging
+import os
 import signal
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -102,6 +104,7 @@ class Service:
         for group, name in (("uavmon.classifiers", cfg.pipeline.classifier),
                             ("uavmon.predictors", cfg.pipeline.predictor)):
             registry.load(group, name)
+        self._cpus = os.sched_getaffinity(0)  # before any pinning (``_pin``)
         self.ingest = (IngestProcess if cfg.service.ingest_process else MavlinkIngest)(
             cfg.service, self._on_system)
         self.bus = None
@@ -134,6 +137,7 @@ class Service:
                 except (NotImplementedError, RuntimeError):  # not the main thread
                     pass
             await self.ingest.start()
+            self._pin()
             watchdog = asyncio.create_task(self._watchdog())
             # What lives as long as the service (modules, models, sessions) goes to the
             # permanent generation, where the collector never walks it: a full collection
@@ -273,6 +277,27 @@ class Service:
             self.writer.add_update(v.flight_id, r.clean, r.state, r.prediction,
                                    self.cfg.pipeline.stored_horizons_s)
 
+    def _pin(self) -> None:
+        """``service.loop_cpus``: this thread (the event loop) there, and every other thread
+        of this process and of its children on ``service.helper_cpus``."""
+        loop_cpus = set(self.cfg.service.loop_cpus)
+        if not loop_cpus:
+            return
+        helpers = set(self.cfg.service.helper_cpus) or (self._cpus - loop_cpus) or loop_cpus
+        me = threading.get_native_id()
+        for pid in (os.getpid(), self.ingest.pid, self.writer.pid if self.writer else None):
+            if pid is None:
+                continue
+            try:
+                tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+            except OSError:  # ended meanwhile
+                continue
+            for tid in tids:
+                try:
+                    os.sched_setaffinity(tid, loop_cpus if tid == me else helpers)
+                except OSError:
+                    pass
+
     # ---- liveness --------------------------------------------------------------------
     def _summary(self, v: Vehicle) -> dict[str, int]:
         out = dict(v.counts)
@@ -299,6 +324,7 @@ class Service:
             periodic = now - last_status >= self.cfg.service.status_interval_s
             if periodic:
                 last_status = now
+                self._pin()  # threads and processes started since (a restarted MAVSDK process)
             for v in list(self.vehicles.values()):
                 if not v.is_vehicle or not v.last_seen_s:
                     continue  # discovered, nothing handled yet: neither online nor lost

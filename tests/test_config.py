@@ -22,10 +22,12 @@ def test_deploy_example_loads():
     ("[service]\nactive = 1", "service.active: expected true or false"),
     ("[service]\nbogus = 1", "unknown key 'bogus'"),
     ("[zenoh]\nmode = 'mesh'", "zenoh.mode"),
+    ("[service]\nloop_cpus = [4096]", "service.loop_cpus: CPU 4096 is not one this process may use"),
+    ("[service]\nhelper_cpus = [0]", "service.helper_cpus needs service.loop_cpus"),
     ("[pipeline]\nhorizons_s = [3, 1]", "horizons_s"),
     ("[service]\nallow_system_ids = [300]", "not a MAVLink system id"),
     ("[nope]\nx = 1", "unknown key 'nope'"),
-], ids=["toml-syntax", "wrong-type", "unknown-key", "bad-mode", "horizons-order", "sysid-range",
+], ids=["toml-syntax", "wrong-type", "unknown-key", "bad-mode", "loop-cpu", "helpers-alone", "horizons-order", "sysid-range",
         "unknown-section"])
 def test_bad_config_is_one_clear_line(tmp_path, text, needle):
     path = tmp_path / "bad.toml"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 import time
 
@@ -145,6 +146,36 @@ def test_ingest_process_killed_is_started_again_and_flights_continue(tmp_path, u
     con = sqlite3.connect(db)
     flights = con.execute("SELECT vehicle_id, count(*) FROM flights GROUP BY vehicle_id").fetchall()
     assert sorted(flights) == [(1, 1), (2, 1)]  # the same flights continue
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
+def test_loop_cpus_pin_the_loop_apart_from_every_helper(tmp_path, udp_port):
+    import psutil
+
+    loop, *rest = sorted(os.sched_getaffinity(0))
+    cfg = tmp_path / "pin.toml"
+    cfg.write_text(f"[service]\nloop_cpus = [{loop}]\nhelper_cpus = [{rest[0]}]\n")
+    zport = free_port(2)
+    proc = start_service(udp_port, zport, str(tmp_path / "pin.db"), "--config", str(cfg))
+    session = wait_listening(proc, zport)
+    session.close()
+    child = _ingest_child(proc)
+    _fly(udp_port, 3.0, vehicles=1)  # the pinning is in place by the first status tick
+
+    def cpus(pid: int) -> dict[int, set[int]]:
+        return {int(t): os.sched_getaffinity(int(t)) for t in os.listdir(f"/proc/{pid}/task")}
+
+    worker = cpus(proc.pid)
+    helpers = psutil.Process(proc.pid).children()
+    try:
+        assert worker.pop(proc.pid) == {loop}  # the event loop runs on the worker's main thread
+        assert worker and all(c == {rest[0]} for c in worker.values()), worker
+        assert len(helpers) == 2 and child.pid in {h.pid for h in helpers}  # MAVSDK, writer
+        for h in helpers:
+            assert all(c == {rest[0]} for c in cpus(h.pid).values()), h.cmdline()
+    finally:
+        code, _, out = stop_service(proc)
+    assert code == 0, out
 
 
 def test_long_reader_does_not_stall_the_service(tmp_path, udp_port):

@@ -10,7 +10,8 @@ receipt-to-publish latency p50 / p99 (measured inside the service
 from the moment a sample was received to the moment its prediction was put on Zenoh),
 MAVSDK callback drops, inbox drops and datagrams the kernel dropped for a full socket
 buffer, CPU (cores used, summed over workers and their history-writer processes) and
-peak RSS (likewise).
+peak RSS (likewise). ``--pin`` gives each worker's event loop a CPU of its own where there
+are CPUs to spare (``service.loop_cpus``), everything else the rest.
 It prints a table and writes it as JSON. It never fails on a timing.
 """
 
@@ -19,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import signal
 import socket
 import subprocess
@@ -47,6 +49,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--synchronized", action="store_true",
                    help="every vehicle's telemetry of a tick at the same instant (default: each at "
                         "its own phase)")
+    p.add_argument("--pin", action="store_true",
+                   help="give worker i's event loop CPU i (modulo the CPUs), and its other threads, its "
+                        "processes and this bench the CPUs left (service.loop_cpus / helper_cpus)")
 
 
 def _free_port(kind: int) -> int:
@@ -129,12 +134,19 @@ def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
     workers = max(1, math.ceil(n / args.per_worker))
     datagrams, positions_sent = _datagrams(n, args.duration, args.rate, args.seed, args.synchronized)
     procs, ports, zports, reports = [], {}, [], []
+    cpus = args.cpus
+    loops = sorted({cpus[w % len(cpus)] for w in range(workers)})
+    helpers = sorted(set(cpus) - set(loops)) or cpus
     for w in range(workers):
         udp, zp = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
         rep = tmp / f"n{n}-w{w}.json"
         cmd = [sys.executable, "-m", "monitor.cli", "--log-level", "warning", "run",
                "--mavlink", f"udpin://127.0.0.1:{udp}", "--zenoh-listen", f"tcp/127.0.0.1:{zp}",
                "--db", str(tmp / f"n{n}-w{w}.db"), "--report", str(rep)]
+        if args.pin:
+            pins = tmp / f"n{n}-w{w}.toml"
+            pins.write_text(f"[service]\nloop_cpus = [{cpus[w % len(cpus)]}]\nhelper_cpus = {helpers}\n")
+            cmd += ["--config", str(pins)]
         procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
         zports.append(zp)
         reports.append(rep)
@@ -166,6 +178,9 @@ def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
         sessions.append(s)
         subs.append(s.declare_subscriber("uavmon/vehicle/*/prediction", on_prediction))
     time.sleep(1.0)
+    if args.pin:  # this bench (sender, subscribers) is a helper too
+        for tid in os.listdir("/proc/self/task"):
+            os.sched_setaffinity(int(tid), set(helpers))
     ps = [psutil.Process(p.pid) for p in procs]
     cpu0 = [_tree_sum(p, _cpu_s) for p in ps]
     peak_rss = [0] * workers
@@ -211,11 +226,13 @@ def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
         "latency_p50_ms": lat50, "latency_p99_ms": lat99,
         "mavsdk_callback_drops": mavsdk_drops, "inbox_drops": inbox_drops, "udp_buffer_drops": udp_drops,
         "cpu_cores": cpu / wall, "peak_rss_mb": sum(peak_rss) / 2 ** 20, "wall_s": wall,
+        "loop_cpus": loops if args.pin else [], "helper_cpus": helpers if args.pin else [],
     }
 
 
 def run(args: argparse.Namespace) -> int:
     rows = []
+    args.cpus = sorted(os.sched_getaffinity(0))  # before ``--pin`` narrows this process's
     with tempfile.TemporaryDirectory(prefix="uavmon-bench-") as tmp:
         for n in args.vehicles:
             row = _one_size(n, args, Path(tmp))
