@@ -127,6 +127,14 @@ def _rss(q) -> int:
     return q.memory_info().rss
 
 
+def _pin_self(cpus) -> None:
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setaffinity(int(tid), set(cpus))
+        except OSError:  # ended meanwhile
+            pass
+
+
 def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
     import psutil
     import zenoh
@@ -178,9 +186,8 @@ def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
         sessions.append(s)
         subs.append(s.declare_subscriber("uavmon/vehicle/*/prediction", on_prediction))
     time.sleep(1.0)
-    if args.pin:  # this bench (sender, subscribers) is a helper too
-        for tid in os.listdir("/proc/self/task"):
-            os.sched_setaffinity(int(tid), set(helpers))
+    if args.pin:  # this bench (sender, subscribers) is a helper too, until the next size
+        _pin_self(helpers)
     ps = [psutil.Process(p.pid) for p in procs]
     cpu0 = [_tree_sum(p, _cpu_s) for p in ps]
     peak_rss = [0] * workers
@@ -202,6 +209,8 @@ def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
             p.wait(timeout=15)
         except subprocess.TimeoutExpired:
             p.kill()
+    if args.pin:
+        _pin_self(cpus)  # the next size's workers inherit it
     for sub in subs:
         sub.undeclare()
     for s in sessions:
