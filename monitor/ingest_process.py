@@ -29,7 +29,7 @@ from typing import Callable
 from .config import ServiceConfig
 from .errors import MonitorError, ServiceError
 from .ingest import Inbox, Link, MavlinkIngest
-from .pipe import HEADER, read_frame, spawn, write_frame
+from .pipe import HEADER, close, read_frame, spawn, write_frame
 
 log = logging.getLogger("uavmon.ingest")
 
@@ -67,7 +67,7 @@ class IngestProcess:
         except (OSError, EOFError, pickle.UnpicklingError):
             first = None
         if first is None or first[0] != "started":
-            _close(proc, 2.0)
+            close(proc, 2.0)
             raise ServiceError(first[1] if first else "the MAVLink ingest process ended while starting")
         self._proc, self._buf = proc, bytearray()
         self._ended = self._loop.create_future()
@@ -121,11 +121,10 @@ class IngestProcess:
             self._report = msg[1]
 
     async def _restart(self) -> None:
-        code = self._proc.poll() if self._proc else None
+        proc, self._proc = self._proc, None
+        await asyncio.to_thread(close, proc, 1.0)
         log.error("the MAVLink ingest process ended (exit code %s); starting it again in %.0f s",
-                  code, RESTART_S)
-        _close(self._proc, 1.0)
-        self._proc = None
+                  proc.returncode, RESTART_S)
         while not self._stopping:
             await asyncio.sleep(RESTART_S)
             if self._stopping:
@@ -160,7 +159,7 @@ class IngestProcess:
         except (OSError, asyncio.TimeoutError):
             log.warning("the MAVLink ingest process did not stop within %.0f s", STOP_TIMEOUT_S)
             self._loop.remove_reader(proc.stdout.fileno())
-        await asyncio.to_thread(_close, proc, 2.0)
+        await asyncio.to_thread(close, proc, 2.0)
         self._proc = None
 
     @property
@@ -176,19 +175,6 @@ class IngestProcess:
         out = dict(self._report)
         out["ingest_process_restarts"] = self.restarts
         return out
-
-
-def _close(proc, timeout: float) -> None:
-    for f in (proc.stdin, proc.stdout):
-        try:
-            f.close()
-        except OSError:
-            pass
-    try:
-        proc.wait(timeout)
-    except Exception:  # noqa: BLE001 - TimeoutExpired
-        proc.kill()
-        proc.wait()
 
 
 # ---- the child ---------------------------------------------------------------------------

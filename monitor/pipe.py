@@ -55,3 +55,17 @@ def spawn(entry: str) -> subprocess.Popen:
         p for p in (root, os.environ.get("PYTHONPATH", "")) if p))
     return subprocess.Popen([sys.executable, "-c", f"from {module} import {function}; {function}()"],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, close_fds=True)
+
+
+def close(proc: subprocess.Popen, timeout: float) -> None:
+    """Close a ``spawn``ed child's pipes and wait for it to exit (killed after ``timeout``)."""
+    for f in (proc.stdin, proc.stdout):
+        try:
+            f.close()
+        except OSError:
+            pass
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()

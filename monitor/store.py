@@ -59,7 +59,7 @@ import sqlite_utils
 
 from .errors import InputError, ServiceError
 from .messages import Alert, Prediction, StateEstimate, TelemetrySample
-from .pipe import read_frame, spawn, write_frame
+from .pipe import close, read_frame, spawn, write_frame
 
 log = logging.getLogger("uavmon.store")
 
@@ -675,16 +675,7 @@ class StoreWriter:
 
     def _close_process(self, timeout: float) -> None:
         proc, self._proc = self._proc, None
-        for f in (proc.stdin, proc.stdout):
-            try:
-                f.close()
-            except OSError:
-                pass
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        close(proc, timeout)
 
     @property
     def dropped(self) -> int:

@@ -9,8 +9,8 @@ processed per second (position updates that reached a pipeline, against those se
 receipt-to-publish latency p50 / p99 (measured inside the service
 from the moment a sample was received to the moment its prediction was put on Zenoh),
 MAVSDK callback drops, inbox drops and datagrams the kernel dropped for a full socket
-buffer, CPU (cores used, summed over workers and their history-writer processes) and
-peak RSS (likewise). ``--pin`` gives each worker's event loop a CPU of its own where there
+buffer, CPU (cores used, summed over workers and their MAVSDK and history-writer
+processes) and peak RSS (likewise). ``--pin`` gives each worker's event loop a CPU of its own where there
 are CPUs to spare (``service.loop_cpus``), everything else the rest.
 It prints a table and writes it as JSON. It never fails on a timing.
 """
