@@ -1,7 +1,7 @@
 """The MAVSDK ingest in a child process of its own (``service.ingest_process``, the default).
 
 ``IngestProcess`` has ``MavlinkIngest``'s interface (``start``, ``stop``, ``subscribe_local``,
-``report``) and runs it, with its ``Mavsdk`` instance and its reader and callback threads,
+``dropped``, ``report``, ``pid``) and runs it, with its ``Mavsdk`` instance and its reader and callback threads,
 in a child process. The child forwards what its taps receive, in order and in batches,
 over its stdout pipe (``monitor.pipe`` frames); the parent's event loop reads that pipe
 itself (``add_reader``) and offers each item to the vehicle's ``Inbox``.
