@@ -29,7 +29,7 @@ from typing import Callable
 from .config import ServiceConfig
 from .errors import MonitorError, ServiceError
 from .ingest import Inbox, Link, MavlinkIngest
-from .pipe import HEADER, close, read_frame, spawn, write_frame
+from .pipe import HEADER, child_streams, close, read_frame, spawn, write_frame
 
 log = logging.getLogger("uavmon.ingest")
 
@@ -269,12 +269,7 @@ class _Forward:
 
 
 def _child_main() -> None:
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    inp, out = 0, os.dup(1)
-    os.dup2(2, 1)  # a stray print must not corrupt the stream
+    inp, out = child_streams()
     cfg, level = read_frame(inp)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     asyncio.run(_child(cfg, inp, out))
@@ -317,6 +312,7 @@ async def _child(cfg: ServiceConfig, inp: int, out_fd: int) -> None:
                 loop.call_soon_threadsafe(ingest.subscribe_local, msg[1])
 
     threading.Thread(target=control, name="uavmon-ingest-control", daemon=True).start()
+
     def report() -> dict:
         return dict(ingest.report(), forward_dropped=dict(out.dropped))
 

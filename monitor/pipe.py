@@ -69,3 +69,16 @@ def close(proc: subprocess.Popen, timeout: float) -> None:
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
+
+
+def child_streams() -> tuple[int, int]:
+    """In a ``spawn``ed child: ignore SIGINT and SIGTERM (its parent stops it), and return
+    the descriptors of the parent's frames (stdin) and of its own (a copy of stdout, which
+    then points at stderr, so that a stray print cannot corrupt the stream)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    out = os.dup(1)
+    os.dup2(2, 1)
+    return 0, out

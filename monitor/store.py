@@ -59,7 +59,7 @@ import sqlite_utils
 
 from .errors import InputError, ServiceError
 from .messages import Alert, Prediction, StateEstimate, TelemetrySample
-from .pipe import close, read_frame, spawn, write_frame
+from .pipe import child_streams, close, read_frame, spawn, write_frame
 
 log = logging.getLogger("uavmon.store")
 
@@ -831,12 +831,8 @@ def _error(kind: str, message: str) -> Exception:
 def _writer_main() -> None:
     """The writer process (``StoreWriter``): frames of calls on stdin, reports on stdout."""
     import select
-    import signal
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    inp, out = 0, os.dup(1)
-    os.dup2(2, 1)  # a stray print must not corrupt the reports
+    inp, out = child_streams()
 
     def tell(msg: tuple) -> None:
         try:
