@@ -81,16 +81,20 @@ class Link:
 
 
 class Inbox:
-    """Bounded hand-over from MAVSDK's callback thread to one vehicle's asyncio task.
+    """Bounded hand-over from MAVSDK's callback thread to the event loop.
 
-    Items are ``(received_t_s, component_id, message name, fields JSON)``."""
+    Items are ``(received_t_s, component_id, message name, fields JSON)``. A consumer either
+    awaits ``drain()`` or, with ``on_ready``, is called on the loop (with the inbox) when
+    the inbox stops being empty and takes its items with ``take()``."""
 
-    def __init__(self, loop: asyncio.AbstractEventLoop, maxlen: int):
+    def __init__(self, loop: asyncio.AbstractEventLoop, maxlen: int,
+                 on_ready: Callable[["Inbox"], None] | None = None):
         self._loop = loop
         self._items: collections.deque = collections.deque()
         self._maxlen = maxlen
         self._event = asyncio.Event()
-        self._waiting = False
+        self._on_ready = on_ready
+        self._waiting = on_ready is not None  # whether the consumer waits to be told
         self.dropped = 0
         self.received = 0
         self.last_offer_s = 0.0  # wall time of the newest item offered (liveness)
@@ -110,10 +114,24 @@ class Inbox:
         self._items.append(item)
         if self._waiting:
             self._waiting = False
-            if in_loop:
+            if self._on_ready is not None:
+                if in_loop:
+                    self._on_ready(self)
+                else:
+                    self._loop.call_soon_threadsafe(self._on_ready, self)
+            elif in_loop:
                 self._event.set()
             else:
                 self._loop.call_soon_threadsafe(self._event.set)
+
+    def take(self) -> list:
+        """Everything queued (``on_ready`` consumers, on the loop); the next offer tells again."""
+        self._waiting = True
+        items = []
+        popleft = self._items.popleft
+        for _ in range(len(self._items)):
+            items.append(popleft())
+        return items
 
     async def drain(self) -> list:
         """Everything queued, waiting until there is something."""

@@ -24,6 +24,7 @@ import logging
 import os
 import pickle
 import threading
+import time
 from typing import Callable
 
 from .config import ServiceConfig
@@ -37,6 +38,11 @@ RESTART_S = 1.0
 #: The child sends its counters this often (``report`` between two of them is that old).
 REPORT_INTERVAL_S = 1.0
 STOP_TIMEOUT_S = 5.0
+#: The child gathers what its taps receive for this long before it writes, so that
+#: hundreds of messages a second cost it and the parent one write and one wake-up each
+#: few milliseconds rather than one per message (at 100 vehicles, 0.23 instead of 0.27
+#: cores for the child; a p50 latency 4-5 ms higher).
+FORWARD_INTERVAL_S = 0.004
 
 
 class IngestProcess:
@@ -225,6 +231,7 @@ class _Outbox:
         items, popleft = self.items, self.items.popleft
         while True:
             self.wake.wait()
+            time.sleep(FORWARD_INTERVAL_S)  # gather: one write and one wake-up of the parent
             self.wake.clear()
             batch = []
             for _ in range(len(items)):

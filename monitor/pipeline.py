@@ -115,35 +115,20 @@ class VehiclePipeline:
         return self._clean_sample(self.track.data[-1], sample)
 
     def process(self, sample: TelemetrySample) -> StepResult | None:
-        if not self._preprocess(sample):
-            return None
-        try:
-            return self._step(sample)
-        except MonitorError:
-            raise
-        except Exception as e:  # one vehicle's numbers must never stop the service
-            self.counts[f"stage_error:{type(e).__name__}"] += 1
-            if self.counts[f"stage_error:{type(e).__name__}"] == 1:
-                log.exception("vehicle %d: pipeline stage failed; window restarted", self.vehicle_id)
-            self.track.reset()
-            return None
+        """The update's result, or None when preprocessing took no new row or a stage
+        failed (counted, window restarted); a ``MonitorError`` is raised."""
+        (out,) = process_batch([(self, sample)])
+        if isinstance(out, Exception):
+            raise out
+        return out
 
-    def _step(self, sample: TelemetrySample) -> StepResult:
-        track, frame = self.track, self.frame
-        row = track.data[-1]
-        t = float(row[_T])
-        clean = self._clean_sample(row, sample)
-        state_name, confidence = self.classifier.classify(track)
-        state = StateEstimate(self.vehicle_id, t, state_name, float(confidence))
-        path = self.predictor.predict(track, state_name, self.horizons_s)
-        radii = np.asarray(self.envelope.radii(path, state_name, track), dtype=float)
-        normals = np.asarray(self.envelope.normals(track, path), dtype=float)
-        prediction = self._prediction(t, state_name, path, radii, normals)
-        alerts: tuple[Alert, ...] = ()
-        gm = self._geofence_monitor()
-        if gm is not None:
-            alerts = tuple(gm.update(t, frame, row[1:4].copy(), path, radii, clean))
-        return StepResult(clean, state, prediction, path, radii, alerts)
+    def _failed(self, e: Exception) -> None:
+        """A stage raised on this vehicle's numbers: counted, its window restarted."""
+        key = f"stage_error:{type(e).__name__}"
+        self.counts[key] += 1
+        if self.counts[key] == 1:
+            log.error("vehicle %d: pipeline stage failed; window restarted", self.vehicle_id, exc_info=e)
+        self.track.reset()
 
     def _prediction(self, t: float, state_name: str, path: PredictedPath, radii: np.ndarray,
                     normals: np.ndarray) -> Prediction:
@@ -169,6 +154,85 @@ class VehiclePipeline:
             v[_GX], v[_GY], v[_GZ], v[_AX], v[_AY], v[_AZ],
             raw.time_boot_s, raw.received_t_s,
         )
+
+
+class _Step:
+    """One vehicle's update on its way through ``process_batch``."""
+
+    __slots__ = ("pipe", "sample", "row", "t", "clean", "state", "path", "radii", "normals", "prediction",
+                 "alerts")
+
+    def __init__(self, pipe: VehiclePipeline, sample: TelemetrySample):
+        self.pipe, self.sample = pipe, sample
+        self.row = pipe.track.data[-1]
+        self.t = float(self.row[_T])
+        self.alerts: tuple[Alert, ...] = ()
+
+
+def _clean(st: _Step) -> None:
+    st.clean = st.pipe._clean_sample(st.row, st.sample)
+
+
+def _classify(st: _Step) -> None:
+    name, confidence = st.pipe.classifier.classify(st.pipe.track)
+    st.state = StateEstimate(st.pipe.vehicle_id, st.t, name, float(confidence))
+
+
+def _predict(st: _Step) -> None:
+    p = st.pipe
+    st.path = p.predictor.predict(p.track, st.state.state, p.horizons_s)
+
+
+def _envelope(st: _Step) -> None:
+    p = st.pipe
+    st.radii = np.asarray(p.envelope.radii(st.path, st.state.state, p.track), dtype=float)
+    st.normals = np.asarray(p.envelope.normals(p.track, st.path), dtype=float)
+
+
+def _message(st: _Step) -> None:
+    st.prediction = st.pipe._prediction(st.t, st.state.state, st.path, st.radii, st.normals)
+
+
+def _fences(st: _Step) -> None:
+    gm = st.pipe._geofence_monitor()
+    if gm is not None:
+        st.alerts = tuple(gm.update(st.t, st.pipe.frame, st.row[1:4].copy(), st.path, st.radii, st.clean))
+
+
+_STAGES = (_clean, _classify, _predict, _envelope, _message, _fences)
+
+
+def process_batch(updates: list[tuple[VehiclePipeline, TelemetrySample]]) -> list:
+    """``VehiclePipeline.process`` of several vehicles' updates (one per pipeline), stage by stage
+    across them: each stage's code and models stay in the CPU's caches for the whole batch
+    instead of being fetched again for every vehicle (``uavmon bench predictor --batch``).
+    Returns, per update, its ``StepResult``, None, or the exception ``process`` would have
+    raised (a ``MonitorError``, or anything preprocessing raised); a vehicle whose stage
+    fails never stops the others."""
+    if len({id(pipe) for pipe, _ in updates}) < len(updates):
+        raise ValueError("process_batch takes one update per pipeline: a later one needs the earlier's result")
+    out: list = [None] * len(updates)
+    live = []
+    for i, (pipe, sample) in enumerate(updates):
+        try:
+            if pipe._preprocess(sample):
+                live.append((i, _Step(pipe, sample)))
+        except Exception as e:  # noqa: BLE001 - the caller's to report, as from process()
+            out[i] = e
+    for stage in _STAGES:
+        kept = []
+        for i, st in live:
+            try:
+                stage(st)
+                kept.append((i, st))
+            except MonitorError as e:
+                out[i] = e
+            except Exception as e:  # one vehicle's numbers must never stop the service
+                st.pipe._failed(e)
+        live = kept
+    for i, st in live:
+        out[i] = StepResult(st.clean, st.state, st.prediction, st.path, st.radii, st.alerts)
+    return out
 
 
 @compiled

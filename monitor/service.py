@@ -6,9 +6,11 @@ Out: the accepted updates on the Zenoh bus (``monitor.bus``), in the history dat
 (``monitor.store.StoreWriter``, the batching writer process) and, for alerts, through
 the configured sink plugins.
 
-One asyncio task per vehicle drains its inbox, converts at the boundary
-(``monitor.convert``) and runs its ``VehiclePipeline`` (when the batch holds several
-position updates, only the newest is predicted: ``service.coalesce_backlog``); a watchdog
+One asyncio task takes the items of every vehicle whose inbox has some, in batches of up
+to ``BATCH_VEHICLES`` vehicles: it converts them at the boundary (``monitor.convert``),
+runs the vehicles' pipelines stage by stage across the batch (``pipeline.process_batch``;
+when a vehicle's items hold several position updates, only the newest is predicted:
+``service.coalesce_backlog``), then publishes and stores the results; a watchdog
 marks vehicles lost after ``service.heartbeat_timeout_s`` without a heartbeat or a position, publishes their
 status and forgets their stale prediction. A vehicle that comes back continues the same
 flight record (its track window restarts after the gap). SIGTERM / SIGINT flush the
@@ -21,6 +23,7 @@ import asyncio
 import collections
 import concurrent.futures
 import gc
+import itertools
 import json
 import logging
 import os
@@ -39,7 +42,7 @@ from .errors import MonitorError, TelemetryRejected
 from .ingest import Inbox, MavlinkIngest
 from .ingest_process import IngestProcess
 from .messages import VehicleStatus, encode
-from .pipeline import StepResult, VehiclePipeline, warm_up
+from .pipeline import StepResult, VehiclePipeline, process_batch, warm_up
 from .protocols import SinkContext
 from .store import StoreWriter
 
@@ -50,6 +53,8 @@ MAV_AUTOPILOT_INVALID = 8
 #: Component ids of autopilots (MAV_COMP_ID_AUTOPILOT1); radios, gimbals, cameras are not vehicles.
 AUTOPILOT_COMPONENTS = frozenset({1})
 LATENCY_WINDOW = 4096
+#: Vehicles handled in one batch before the loop reads its links again (``_runner``).
+BATCH_VEHICLES = 32
 
 
 class _AlertStore:
@@ -65,7 +70,7 @@ class _AlertStore:
 @dataclass
 class Vehicle:
     system_id: int
-    inbox: Inbox
+    inbox: Inbox | None
     fuser: TelemetryFuser
     pipeline: VehiclePipeline | None = None
     #: The flight's id, or until the writer has opened it the Future of that id (the
@@ -76,7 +81,6 @@ class Vehicle:
     last_seen_s: float = 0.0
     discovered_s: float = 0.0  # when its autopilot's HEARTBEAT made it a vehicle
     counts: collections.Counter = field(default_factory=collections.Counter)
-    task: asyncio.Task | None = None
 
 
 def _flight_number(flight_id) -> int:
@@ -109,6 +113,9 @@ class Service:
             cfg.service, self._on_system)
         self.bus = None
         self.writer = None
+        self._ready: dict[int, Vehicle] = {}  # vehicles with items to handle, oldest first
+        self._wake = asyncio.Event()
+        self._runner_task: asyncio.Task | None = None
 
     def stop(self) -> None:
         self._stop.set()
@@ -136,6 +143,7 @@ class Service:
                     loop.add_signal_handler(sig, self._stop.set)
                 except (NotImplementedError, RuntimeError):  # not the main thread
                     pass
+            self._runner_task = asyncio.create_task(self._runner(), name="vehicles")
             await self.ingest.start()
             self._pin()
             watchdog = asyncio.create_task(self._watchdog())
@@ -154,9 +162,8 @@ class Service:
             await self._shutdown()
 
     async def _shutdown(self) -> None:
-        for v in self.vehicles.values():  # first, so that nothing competes with the flush
-            if v.task:
-                v.task.cancel()
+        if self._runner_task is not None:  # first, so that nothing competes with the flush
+            self._runner_task.cancel()
         await self.ingest.stop()
         now = time.time()
         for v in self.vehicles.values():
@@ -173,13 +180,12 @@ class Service:
     def _on_system(self, system_id: int, has_autopilot: bool = False) -> Inbox | None:
         if system_id in self.vehicles:
             return self.vehicles[system_id].inbox
-        inbox = Inbox(self._loop, self.cfg.service.queue_size)
-        v = Vehicle(system_id, inbox, TelemetryFuser(system_id))
-        v.task = asyncio.create_task(self._vehicle_task(v), name=f"vehicle {system_id}")
+        v = Vehicle(system_id, None, TelemetryFuser(system_id))
+        v.inbox = Inbox(self._loop, self.cfg.service.queue_size, lambda _inbox, v=v: self._mark_ready(v))
         self.vehicles[system_id] = v
         if has_autopilot:
             self._become_vehicle(v, time.time())
-        return inbox
+        return v.inbox
 
     def _become_vehicle(self, v: Vehicle, t_s: float) -> None:
         v.is_vehicle = True
@@ -192,21 +198,73 @@ class Service:
             self.flights[v.system_id] = v.flight_id
         log.info("vehicle %d discovered", v.system_id)
 
-    async def _vehicle_task(self, v: Vehicle) -> None:
+    # ---- the vehicles' updates, in batches -------------------------------------------
+    def _mark_ready(self, v: Vehicle) -> None:
+        self._ready[v.system_id] = v
+        if not self._wake.is_set():
+            self._wake.set()
+
+    async def _runner(self) -> None:
+        """Handle every vehicle whose inbox has items, at most ``BATCH_VEHICLES`` at a time,
+        then let the loop read its links again."""
+        ready = self._ready
         while True:
-            items = await v.inbox.drain()
-            await asyncio.sleep(0)  # fairness: every vehicle gets its turn between batches
-            try:
-                self._handle(v, items)
-            except MonitorError as e:
-                v.counts["error"] += 1
-                log.warning("vehicle %d: %s", v.system_id, e)
-            except Exception:  # never let one vehicle's data end its task
-                v.counts["error"] += 1
-                log.exception("vehicle %d: unexpected error", v.system_id)
+            await self._wake.wait()
+            self._wake.clear()
+            while ready:
+                batch = []
+                for sid in list(itertools.islice(ready, BATCH_VEHICLES)):
+                    v = ready.pop(sid)
+                    batch.append((v, v.inbox.take()))
+                try:
+                    self._handle_batch(batch)
+                except Exception:  # each vehicle's faults are caught inside: this is a bug
+                    log.exception("a batch of %d vehicles failed", len(batch))
+                await asyncio.sleep(0)
 
     def _handle(self, v: Vehicle, items: list) -> None:
-        samples: list = []  # (sample, received t) of this batch, oldest first
+        """One vehicle's items (``_handle_batch`` of one)."""
+        self._handle_batch([(v, items)])
+
+    def _handle_batch(self, batch: list[tuple[Vehicle, list]]) -> None:
+        """Convert each vehicle's items, run the pipelines stage by stage across the batch
+        (``pipeline.process_batch``), then publish every result: the numeric core runs
+        back to back, its code and models still in the CPU's caches, rather than
+        interleaved with Zenoh, the writer and the loop."""
+        pending = []  # (vehicle, its samples to predict, oldest first)
+        for v, items in batch:
+            samples = self._guarded(v, self._samples, v, items)
+            if samples:
+                samples = self._guarded(v, self._backlog, v, samples)
+            if samples:
+                pending.append((v, samples))
+        # A vehicle's k-th update goes in the k-th call: it needs the ones before it.
+        for k in range(max((len(samples) for _, samples in pending), default=0)):
+            updates = [(v, samples[k]) for v, samples in pending if k < len(samples)]
+            results = process_batch([(v.pipeline, sample) for v, (sample, _) in updates])
+            for (v, (_, t_s)), r in zip(updates, results):
+                if isinstance(r, Exception):
+                    self._error(v, r)
+                elif r is not None:
+                    self._guarded(v, self._publish, v, r, t_s)
+
+    def _guarded(self, v: Vehicle, fn, *args):
+        try:
+            return fn(*args)
+        except Exception as e:  # noqa: BLE001 - never let one vehicle's data stop the others
+            self._error(v, e)
+        return None
+
+    def _error(self, v: Vehicle, e: Exception) -> None:
+        v.counts["error"] += 1
+        if isinstance(e, MonitorError):
+            log.warning("vehicle %d: %s", v.system_id, e)
+        else:
+            log.error("vehicle %d: unexpected error", v.system_id, exc_info=e)
+
+    def _samples(self, v: Vehicle, items: list) -> list:
+        """The position updates in ``items``: (sample, received t), oldest first."""
+        samples: list = []
         for t_s, component_id, name, fields_json in items:
             if component_id not in AUTOPILOT_COMPONENTS:
                 v.counts["non_autopilot_component"] += 1
@@ -241,19 +299,20 @@ class Service:
             self._seen(v, t_s)
             self.updates_in += 1
             samples.append((sample, t_s))
-        if not samples:
-            return
-        backlog = samples[:-1] if self.cfg.service.coalesce_backlog else []
-        for sample, _ in backlog:
+        return samples
+
+    def _backlog(self, v: Vehicle, samples: list) -> list:
+        """With ``service.coalesce_backlog``, all but the newest sample only into the track
+        and the history; returns the samples left to predict."""
+        if not self.cfg.service.coalesce_backlog:
+            return samples
+        for sample, _ in samples[:-1]:
             clean = v.pipeline.ingest(sample)
             v.counts["coalesced"] += 1
             self.coalesced += 1
             if clean is not None and self.writer and v.flight_id is not None:
                 self.writer.call("add_telemetry", v.flight_id, clean)
-        for sample, t_s in samples[len(backlog):]:
-            result = v.pipeline.process(sample)
-            if result is not None:
-                self._publish(v, result, t_s)
+        return samples[-1:]
 
     def _seen(self, v: Vehicle, t_s: float) -> None:
         v.last_seen_s = t_s

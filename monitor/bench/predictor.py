@@ -35,6 +35,39 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pipeline", action="store_true",
                    help="time the whole update instead: VehiclePipeline.process (preprocessing, "
                         "recognition, the config's predictor, envelope, fences) and encoding its three messages")
+    p.add_argument("--fleet", type=int, default=0, metavar="N",
+                   help="with --pipeline: N vehicles, their updates in time order (CPU time per update)")
+    p.add_argument("--batch", type=int, default=1, metavar="B",
+                   help="with --fleet: updates per process_batch call (default 1)")
+
+
+def _measure_fleet(samples, cfg, batch: int) -> float:
+    """CPU µs per update of a fleet's samples (time order), ``batch`` at a time."""
+    from monitor.pipeline import VehiclePipeline, process_batch
+
+    pipes = {}
+    for s in samples:
+        if s.vehicle_id not in pipes:
+            pipes[s.vehicle_id] = VehiclePipeline(s.vehicle_id, cfg)
+    warm = len(samples) // 4  # the tracks fill, the filters start: not steady state
+    for s in samples[:warm]:
+        pipes[s.vehicle_id].process(s)
+    spent, i, n = 0.0, warm, 0
+    gc.disable()
+    try:
+        while i < len(samples):
+            chunk, seen = [], set()
+            while i < len(samples) and len(chunk) < batch and samples[i].vehicle_id not in seen:
+                seen.add(samples[i].vehicle_id)
+                chunk.append((pipes[samples[i].vehicle_id], samples[i]))
+                i += 1
+            t0 = time.thread_time()
+            process_batch(chunk)
+            spent += time.thread_time() - t0
+            n += len(chunk)
+    finally:
+        gc.enable()
+    return 1e6 * spent / n
 
 
 def _measure_pipeline(samples, cfg) -> np.ndarray:
@@ -96,6 +129,17 @@ def run(args: argparse.Namespace) -> int:
 
     if not 1.0 <= args.rate <= 10.0 or args.duration < 20 or args.repeat < 1:
         raise ConfigError("--rate must be 1..10 Hz, --duration >= 20 s and --repeat >= 1")
+    if args.fleet:
+        if not args.pipeline or args.fleet < 1 or args.batch < 1:
+            raise ConfigError("--fleet N needs --pipeline, N >= 1 and --batch >= 1")
+        messages, _ = simulate(SimSpec(vehicles=args.fleet, seed=args.seed, duration_s=args.duration,
+                                       rate_hz=args.rate))
+        samples = sorted(samples_from_mavlink(messages), key=lambda s: s.t_s)
+        config = config_mod.load(None)
+        us = [_measure_fleet(samples, config, args.batch) for _ in range(args.repeat)]
+        print(f"{args.fleet} vehicles, {len(samples)} samples at {args.rate:g} Hz, batches of {args.batch}: "
+              f"{np.mean(us):.0f} µs CPU per update (passes {', '.join(f'{u:.0f}' for u in us)})")
+        return 0
     messages, _ = simulate(SimSpec(vehicles=1, seed=args.seed, duration_s=args.duration, rate_hz=args.rate,
                                    vehicle_types=(args.type,)))
     samples = list(samples_from_mavlink(messages))
