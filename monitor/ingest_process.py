@@ -38,10 +38,10 @@ RESTART_S = 1.0
 #: The child sends its counters this often (``report`` between two of them is that old).
 REPORT_INTERVAL_S = 1.0
 STOP_TIMEOUT_S = 5.0
-#: The child gathers what its taps receive for this long before it writes, so that
-#: hundreds of messages a second cost it and the parent one write and one wake-up each
-#: few milliseconds rather than one per message (at 100 vehicles, 0.23 instead of 0.27
-#: cores for the child; a p50 latency 4-5 ms higher).
+#: The child writes at most this often: what its taps receive within that time of the last
+#: write waits for the next, so that hundreds of messages a second cost it and the parent
+#: one write and one wake-up each few milliseconds rather than one per message; a quiet
+#: link waits for nothing (as ``monitor.ingest.HOLD_S`` for the datagrams).
 FORWARD_INTERVAL_S = 0.004
 
 
@@ -229,9 +229,13 @@ class _Outbox:
 
     def _run(self) -> None:
         items, popleft = self.items, self.items.popleft
+        last_write = 0.0
         while True:
             self.wake.wait()
-            time.sleep(FORWARD_INTERVAL_S)  # gather: one write and one wake-up of the parent
+            hold = last_write + FORWARD_INTERVAL_S - time.monotonic()
+            if hold > 0:  # busy: gather until then, for one write and one wake-up of the parent
+                time.sleep(hold)
+            last_write = time.monotonic()
             self.wake.clear()
             batch = []
             for _ in range(len(items)):
