@@ -205,7 +205,8 @@ _STAGES = (_clean, _classify, _predict, _envelope, _message, _fences)
 def process_batch(updates: list[tuple[VehiclePipeline, TelemetrySample]]) -> list:
     """``VehiclePipeline.process`` of several vehicles' updates (one per pipeline), stage by stage
     across them: each stage's code and models stay in the CPU's caches for the whole batch
-    instead of being fetched again for every vehicle (``uavmon bench predictor --batch``).
+    instead of being fetched again for every vehicle (``uavmon bench predictor --pipeline
+    --fleet N --batch B`` measures it).
     Returns, per update, its ``StepResult``, None, or the exception ``process`` would have
     raised (a ``MonitorError``, or anything preprocessing raised); a vehicle whose stage
     fails never stops the others."""
