@@ -127,11 +127,7 @@ class Inbox:
     def take(self) -> list:
         """Everything queued (``on_ready`` consumers, on the loop); the next offer tells again."""
         self._waiting = True
-        items = []
-        popleft = self._items.popleft
-        for _ in range(len(self._items)):
-            items.append(popleft())
-        return items
+        return self._pop_all()
 
     async def drain(self) -> list:
         """Everything queued, waiting until there is something."""
@@ -142,9 +138,12 @@ class Inbox:
                 self._waiting = False
                 break
             await self._event.wait()
+        return self._pop_all()
+
+    def _pop_all(self) -> list:
         items = []
         popleft = self._items.popleft
-        for _ in range(len(self._items)):
+        for _ in range(len(self._items)):  # what another thread offers meanwhile stays
             items.append(popleft())
         return items
 
