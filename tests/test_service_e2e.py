@@ -70,6 +70,18 @@ def wait_listening(proc: subprocess.Popen, zport: int, timeout: float = 20.0) ->
     raise AssertionError("service never listened on Zenoh")
 
 
+def start_watched(tmp_path, udp_port: int, name: str):
+    """A service with a history file ``{name}.db`` and a report, and a Zenoh subscriber
+    collecting its predictions: (process, session, subscriber, collector, db, report)."""
+    zport, db = free_port(2), str(tmp_path / f"{name}.db")
+    report = tmp_path / "report.json"
+    proc = start_service(udp_port, zport, db, "--report", str(report))
+    session = wait_listening(proc, zport)
+    got = Collector()
+    sub = session.declare_subscriber("uavmon/vehicle/*/prediction", got)
+    return proc, session, sub, got, db, report
+
+
 def stop_service(proc: subprocess.Popen) -> tuple[int, float, str]:
     t0 = time.time()
     proc.send_signal(signal.SIGTERM)
@@ -82,12 +94,7 @@ def stop_service(proc: subprocess.Popen) -> tuple[int, float, str]:
 
 
 def test_three_vehicles_end_to_end(tmp_path, udp_port):
-    zport, db = free_port(2), str(tmp_path / "live.db")
-    report = tmp_path / "report.json"
-    proc = start_service(udp_port, zport, db, "--report", str(report))
-    session = wait_listening(proc, zport)
-    got = Collector()
-    sub = session.declare_subscriber("uavmon/vehicle/*/prediction", got)
+    proc, session, sub, got, db, report = start_watched(tmp_path, udp_port, "live")
     status = Collector()
     sub2 = session.declare_subscriber("uavmon/vehicle/*/status", status)
     time.sleep(0.5)
@@ -143,12 +150,7 @@ def test_three_vehicles_end_to_end(tmp_path, udp_port):
 
 
 def test_bad_fields_are_rejected_counted_and_service_keeps_serving(tmp_path, udp_port):
-    zport, db = free_port(2), str(tmp_path / "bad.db")
-    report = tmp_path / "report.json"
-    proc = start_service(udp_port, zport, db, "--report", str(report))
-    session = wait_listening(proc, zport)
-    got = Collector()
-    sub = session.declare_subscriber("uavmon/vehicle/*/prediction", got)
+    proc, session, sub, got, _db, report = start_watched(tmp_path, udp_port, "bad")
     time.sleep(0.5)
     send_udp(SimSpec(vehicles=2, seed=5, duration_s=8.0, bad_field_rate=0.1), "127.0.0.1", udp_port,
              speed=2.0)

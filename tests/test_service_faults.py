@@ -12,7 +12,7 @@ import pytest
 from monitor.sim import SimSpec, send_udp
 
 from .conftest import free_port
-from .test_service_e2e import Collector, start_service, stop_service, wait_listening
+from .test_service_e2e import Collector, start_service, start_watched, stop_service, wait_listening
 
 pytestmark = pytest.mark.integration
 
@@ -120,12 +120,7 @@ def test_ingest_process_killed_is_started_again_and_flights_continue(tmp_path, u
     import signal
     import threading
 
-    zport, db = free_port(2), str(tmp_path / "child.db")
-    report = tmp_path / "report.json"
-    proc = start_service(udp_port, zport, db, "--report", str(report))
-    session = wait_listening(proc, zport)
-    preds = Collector()
-    sub = session.declare_subscriber("uavmon/vehicle/*/prediction", preds)
+    proc, session, sub, preds, db, report = start_watched(tmp_path, udp_port, "child")
     time.sleep(0.5)
     sender = threading.Thread(target=_fly, args=(udp_port, 12.0))
     sender.start()
