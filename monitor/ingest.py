@@ -13,6 +13,10 @@ With ``service.active = true`` MAVSDK owns the links itself and talks as a groun
 Before MAVSDK sees a byte, ``monitor.frames`` splits it into frames so that the allow-list
 is kept, the number of tracked system ids is bounded (a burst from hundreds of unknown ids
 is counted, not tracked), and two sources claiming one system id are noticed and reported.
+MAVSDK reports a new system only at a heartbeat, and a tap can subscribe to its messages only
+after that: a new system's frames wait (``HELD_FRAMES`` at most) until its tap exists, and then
+go to MAVSDK again from the first, carrying the times they were received, so that its first
+messages are neither lost nor stamped late.
 
 Each link is read by its own thread, so MAVSDK keeps being fed while the event loop is busy.
 A UDP link with dense traffic (a fleet) is handed over in gulps: what arrives within
@@ -38,6 +42,8 @@ from dataclasses import dataclass
 from typing import Callable, NamedTuple
 from urllib.parse import urlparse
 
+from pymavlink.dialects.v20 import common as mavlink2
+
 from .config import ServiceConfig
 from .convert import LOCAL_MESSAGES, MESSAGES
 from .errors import ConfigError, ServiceError
@@ -53,6 +59,9 @@ HOLD_S = 0.005
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)  # Linux
 #: Distinct unknown system ids remembered for the report (beyond: counted only).
 MAX_UNKNOWN_IDS_REPORTED = 64
+#: Frames of a new system kept until its tap exists (beyond: the oldest dropped, counted).
+HELD_FRAMES = 256
+_SUBSCRIBED = {cls.id: cls.msgname for cls in mavlink2.mavlink_map.values() if cls.msgname in MESSAGES}
 
 
 @dataclass(frozen=True)
@@ -159,6 +168,8 @@ class MavlinkIngest:
         self._tracked: set[int] = set()
         self._owner: dict[int, tuple[str, float]] = {}
         self._taps: dict[int, _Tap] = {}
+        self._held: dict[int, collections.deque] = {}  # new systems' frames, until tapped
+        self._tapped: set[int] = set()  # systems whose frames go straight to MAVSDK
         self._local_taps: set[int] = set()
         self._sockets: list[socket.socket] = []
         self._threads: list[threading.Thread] = []
@@ -351,7 +362,9 @@ class MavlinkIngest:
             stats["truncated_frames"] += 1
             tail = b""
         accepted = []
+        ok = 0
         now = time.monotonic()
+        received_s = time.time()
         for frame in frames:
             sid = frame.system_id
             if sid not in self._tracked and not self._admit(frame):
@@ -365,11 +378,43 @@ class MavlinkIngest:
                     log.warning("system id %d claimed by two sources: %s", sid, ", ".join(sorted(claimants)))
                 continue
             self._owner[sid] = (source, now)
-            accepted.append(frame.data)
-        stats["frames"] += len(accepted)
+            ok += 1
+            if sid in self._tapped:
+                accepted.append(frame.data)
+            else:
+                self._hold(frame, received_s, accepted)
+        stats["frames"] += ok
         if accepted and self.mavsdk is not None:
             self.mavsdk.pass_received_raw_bytes(b"".join(accepted))
         return tail
+
+    def _hold(self, frame, received_s: float, accepted: list) -> None:
+        """Keep a frame of a system that has no tap yet (feed lock held). Its first frame,
+        which makes MAVSDK create the system, and its heartbeats, which make MAVSDK report
+        it (and so make its tap), go to MAVSDK at once too."""
+        held = self._held.get(frame.system_id)
+        if held is None:
+            held = self._held[frame.system_id] = collections.deque()
+            accepted.append(frame.data)
+        elif frame.message_id == 0:  # HEARTBEAT
+            accepted.append(frame.data)
+        if len(held) >= HELD_FRAMES:
+            held.popleft()
+            self.stats["held_frames_dropped"] += 1
+        held.append((frame, received_s))
+
+    def _release(self, sid: int, received: collections.deque | None) -> None:
+        """``sid`` has its tap: what it sent so far goes to MAVSDK (again, for the frames that
+        went at once), and from now on its frames go straight there (feed lock held). The
+        tap's subscribed messages among them are put on ``received``, with their receipt
+        times, for the tap's callback to take in order."""
+        held = self._held.pop(sid, ())
+        self._tapped.add(sid)
+        for frame, received_s in held:
+            name = _SUBSCRIBED.get(frame.message_id)
+            if received is not None and name is not None and crc_ok(frame):
+                received.append((name, received_s))
+            self.mavsdk.pass_received_raw_bytes(frame.data)  # one call each, as in feed_datagrams
 
     def _admit(self, frame) -> bool:
         """Whether a frame of a not yet tracked system id starts tracking it."""
@@ -406,24 +451,20 @@ class MavlinkIngest:
             sid = system.get_system_id()
             if sid in self._taps:
                 continue
-            # MAVSDK discovered it from a HEARTBEAT our taps were too late to see: tell the
-            # service whether that was an autopilot, so its first second is not lost.
             inbox = self._on_system(sid, system.has_autopilot())
-            if inbox is None:
-                self._taps[sid] = _Tap(system, _NoTap(), None)
-                continue
-            tap = MavlinkDirect(system)
-            offer = inbox.offer
-            clock = time.time
-
-            def on_message(msg, _ud, offer=offer, clock=clock):
-                if not getattr(_callback_thread, "pinned", False):
-                    pin_thread_state()
-                offer((clock(), msg.component_id, msg.message_name, msg.fields_json))
-
-            for name in MESSAGES:
-                tap.subscribe_message(name, on_message)
-            self._taps[sid] = _Tap(system, tap, on_message)
+            # Under the feed lock: no frame of it reaches MAVSDK between the subscription and
+            # the release of what it sent before, which the tap would then see twice.
+            with self._feed_lock:
+                if inbox is None:
+                    self._taps[sid] = _Tap(system, _NoTap(), None)
+                    self._release(sid, None)
+                    continue
+                tap, received = MavlinkDirect(system), collections.deque()
+                on_message = _callback(inbox.offer, received)
+                for name in MESSAGES:
+                    tap.subscribe_message(name, on_message)
+                self._taps[sid] = _Tap(system, tap, on_message)
+                self._release(sid, received)
 
     def subscribe_local(self, system_id: int) -> bool:
         """Also deliver ``LOCAL_MESSAGES`` of ``system_id`` (a vehicle without a global
@@ -450,6 +491,25 @@ class MavlinkIngest:
         out["unknown_system_ids"] = dict(sorted(self.unknown_ids.items()))
         out["conflicting_system_ids"] = {k: sorted(v) for k, v in self.conflicts.items()}
         return out
+
+
+def _callback(offer: Callable, received: collections.deque) -> Callable:
+    """A MavlinkDirect subscriber that offers each message to an inbox, stamped with the time
+    it arrived: now, or for the messages held until the tap existed, the ``(name, time)``
+    at the head of ``received`` (one a frame MAVSDK did not deliver left behind is skipped)."""
+    clock = time.time
+
+    def on_message(msg, _ud):
+        if not getattr(_callback_thread, "pinned", False):
+            pin_thread_state()
+        name, t_s = msg.message_name, None
+        while received and t_s is None:
+            held_name, held_t_s = received.popleft()
+            if held_name == name:
+                t_s = held_t_s
+        offer((t_s or clock(), msg.component_id, name, msg.fields_json))
+
+    return on_message
 
 
 #: Per thread state: ``pinned`` is set once ``pin_thread_state`` kept it (and lost with it).

@@ -6,12 +6,13 @@ import asyncio
 import json
 import socket
 import threading
+import time
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from monitor.config import ServiceConfig
-from monitor.ingest import Inbox, Link, MavlinkIngest
+from monitor.ingest import HELD_FRAMES, Inbox, Link, MavlinkIngest
 
 pytestmark = pytest.mark.integration
 
@@ -197,8 +198,41 @@ def test_dense_udp_traffic_reaches_mavsdk_whole(udp_port):
     report, inboxes = asyncio.run(_run(cfg, feed))
     assert sorted(inboxes) == list(vehicles)
     for sid, box in inboxes.items():
-        ticks = {json.loads(f)["time_boot_ms"] // 100 for _, _, n, f in box._items if n == "GLOBAL_POSITION_INT"}
+        ticks = {t // 100 for t in _positions(box)}
         assert set(range(1, 21)) <= ticks, (sid, sorted(ticks))
+
+
+def _positions(box: Inbox) -> list[int]:
+    return [json.loads(f)["time_boot_ms"] for _, _, n, f in box._items if n == "GLOBAL_POSITION_INT"]
+
+
+def test_a_new_vehicles_first_messages_wait_for_its_tap():
+    """MAVSDK reports a system at a heartbeat, and only then can a tap subscribe: what the
+    system sent before, and with that heartbeat, still arrives, each message once, stamped
+    with the time it was received."""
+    def positions_only(sid: int, k: int) -> bytes:
+        buf, mav = vehicle(sid)
+        mav.global_position_int_send(k * 100, 473977420 + k, 85455940, 500000, 12000, 100, 0, 0, 9000)
+        return buf.take()
+
+    fed = []
+
+    async def feed(ingest):
+        for k in range(5):
+            fed.append(time.time())
+            ingest.feed(positions_only(9, k), "udp:a")
+            await asyncio.sleep(0.05)
+        ingest.feed(burst(9, 5), "udp:a")  # its first heartbeat, and a position after it
+        await asyncio.sleep(0.3)
+        ingest.feed(burst(9, 6), "udp:a")
+        for k in range(300):  # a system that never says what it is: held, bounded
+            ingest.feed(positions_only(11, k), "udp:b")
+
+    report, inboxes = asyncio.run(_run(ServiceConfig(mavlink=()), feed))
+    assert _positions(inboxes[9]) == [k * 100 for k in range(7)]
+    stamps = [t for t, _, n, _ in inboxes[9]._items if n == "GLOBAL_POSITION_INT"][:5]
+    assert stamps == pytest.approx(fed, abs=0.01)
+    assert 11 not in inboxes and report["held_frames_dropped"] == 300 - HELD_FRAMES
 
 
 def test_ingest_child_outbox_is_bounded_and_counts_per_vehicle():
