@@ -69,11 +69,16 @@ async def _one_size(n: int, args: argparse.Namespace) -> dict:
     decoded = [0]
 
     async def consume(inbox: Inbox) -> None:
+        global_position = False  # counted as ``_datagrams`` counts them sent
         while True:
             for _t, _comp, name, fields_json in await inbox.drain():
                 orjson.loads(fields_json)  # as the service does
                 decoded[0] += 1
-                positions[0] += name == "GLOBAL_POSITION_INT"
+                if name == "GLOBAL_POSITION_INT":
+                    global_position = True
+                    positions[0] += 1
+                elif name == "GPS_RAW_INT" and not global_position:
+                    positions[0] += 1
 
     tasks = []
 

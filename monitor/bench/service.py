@@ -61,7 +61,9 @@ def _free_port(kind: int) -> int:
 
 
 def _datagrams(n: int, duration_s: float, rate_hz: float, seed: int, synchronized: bool = False):
-    """[(t_offset_s, system_id, bytes)] grouped per vehicle and tick, and position updates sent.
+    """[(t_offset_s, system_id, bytes)] grouped per vehicle and tick, and position updates sent
+    (GLOBAL_POSITION_INT, and as the service takes them, a vehicle's GPS_RAW_INT before its
+    first GLOBAL_POSITION_INT).
 
     A vehicle's datagrams go out at its own phase within the tick (drawn uniformly, seeded),
     as vehicles on their own clocks send them. ``synchronized``: every vehicle's at the tick
@@ -74,11 +76,16 @@ def _datagrams(n: int, duration_s: float, rate_hz: float, seed: int, synchronize
     ticks: dict[tuple[int, int], bytearray] = defaultdict(bytearray)
     t0 = None
     positions = 0
+    global_position: set[int] = set()  # vehicles that have sent a GLOBAL_POSITION_INT
     for t, sid, data in messages:
         t0 = t if t0 is None else t0
         ticks[(int((t - t0) * rate_hz), sid)] += data
-        if data[0] == 0xFD and data[7] == 33 and data[8] == 0 and data[9] == 0:
-            positions += 1
+        if data[0] == 0xFD and data[8] == 0 and data[9] == 0:
+            if data[7] == 33:
+                global_position.add(sid)
+                positions += 1
+            elif data[7] == 24 and sid not in global_position:
+                positions += 1
     phase = defaultdict(float)
     if not synchronized:
         rng = np.random.default_rng(seed)
