@@ -41,6 +41,7 @@ from .convert import RAW_GPS_FALLBACK_S, TelemetryFuser
 from .errors import MonitorError, TelemetryRejected
 from .ingest import Inbox, MavlinkIngest
 from .ingest_process import IngestProcess
+from .latency import LatencyHistogram
 from .messages import VehicleStatus, encode
 from .pipeline import StepResult, VehiclePipeline, process_batch, warm_up
 from .protocols import SinkContext
@@ -52,7 +53,6 @@ MAV_TYPE_GCS = 6
 MAV_AUTOPILOT_INVALID = 8
 #: Component ids of autopilots (MAV_COMP_ID_AUTOPILOT1); radios, gimbals, cameras are not vehicles.
 AUTOPILOT_COMPONENTS = frozenset({1})
-LATENCY_WINDOW = 4096
 #: Vehicles handled in one batch before the loop reads its links again (``_runner``).
 BATCH_VEHICLES = 32
 
@@ -98,7 +98,7 @@ class Service:
         self.fences_per_vehicle = fences_per_vehicle or {}
         self.vehicles: dict[int, Vehicle] = {}
         self.flights: dict[int, int] = {}
-        self.latencies_s: collections.deque = collections.deque(maxlen=LATENCY_WINDOW)
+        self.latency = LatencyHistogram()  # receipt to publish, of every update published
         self.updates_in = 0  # position updates that reached a pipeline
         self.processed = 0  # updates published (the rest were rejected by preprocessing)
         self.coalesced = 0  # backlogged updates tracked and stored, not predicted
@@ -329,7 +329,7 @@ class Service:
         for alert in r.alerts:
             for sink in self.sinks:
                 sink.emit(alert)
-        self.latencies_s.append(time.time() - received_t_s)
+        self.latency.add(time.time() - received_t_s)
         self.processed += 1
         if self.writer and v.flight_id is not None:
             # One queued call per update (telemetry, state and prediction rows together).
@@ -406,14 +406,14 @@ class Service:
                     self._publish_status(v)
 
     def report(self) -> dict:
-        lat = sorted(self.latencies_s)
-        pct = (lambda q: lat[min(len(lat) - 1, int(q * len(lat)))] if lat else float("nan"))
         return {
             "vehicles": sorted(k for k, v in self.vehicles.items() if v.is_vehicle),
             "updates_in": self.updates_in,
             "processed": self.processed,
             "coalesced": self.coalesced,
-            "latency_p50_ms": 1e3 * pct(0.5), "latency_p99_ms": 1e3 * pct(0.99),
+            "latency_p50_ms": 1e3 * self.latency.quantile_s(0.5),
+            "latency_p99_ms": 1e3 * self.latency.quantile_s(0.99),
+            "latency_histogram": self.latency.counts,
             "ingest": self.ingest.report(),
             "bus": self.bus.report() if self.bus is not None else {},
             "per_vehicle": {k: self._summary(v) for k, v in self.vehicles.items()},

@@ -6,8 +6,9 @@ simulator stream to them over UDP in real time at 10 Hz (one datagram per vehicl
 at the vehicle's own phase, or with ``--synchronized`` all vehicles' at once), subscribes to
 every prediction with a separate Zenoh session, and reports: vehicles served, position updates sent and
 processed per second (position updates that reached a pipeline, against those sent),
-receipt-to-publish latency p50 / p99 (measured inside the service
-from the moment a sample was received to the moment its prediction was put on Zenoh),
+receipt-to-publish latency p50 / p99 of every update predicted over the run, all workers
+together (measured inside the service from the moment a sample was received to the moment
+its prediction was put on Zenoh; ``monitor.latency``),
 MAVSDK callback drops, inbox drops and datagrams the kernel dropped for a full socket
 buffer, CPU (cores used, summed over workers and their MAVSDK and history-writer
 processes) and peak RSS (likewise). ``--pin`` gives each worker's event loop a CPU of its own where there
@@ -33,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..latency import LatencyHistogram
 from . import write_rows
 
 DEFAULT_SIZES = (1, 10, 50, 100, 200)
@@ -226,8 +228,9 @@ def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
     processed = sum(r["updates_in"] for r in rep)
     predicted = sum(r["processed"] for r in rep)
     coalesced = sum(r.get("coalesced", 0) for r in rep)
-    lat50 = max((r["latency_p50_ms"] for r in rep), default=float("nan"))
-    lat99 = max((r["latency_p99_ms"] for r in rep), default=float("nan"))
+    latency = LatencyHistogram()
+    for r in rep:
+        latency.merge(LatencyHistogram(r["latency_histogram"]))
     inbox_drops = sum(c.get("inbox_dropped", 0) for r in rep for c in r["per_vehicle"].values())
     mavsdk_drops = sum(r["ingest"].get("mavsdk_callbacks_dropped", 0) for r in rep)
     udp_drops = sum(n for r in rep for k, n in r["ingest"].items() if k.startswith("udp_buffer_drops"))
@@ -239,7 +242,7 @@ def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
         "processed_share": processed / max(1, positions_sent),
         "updates_predicted_per_s": predicted / wall, "coalesced": coalesced,
         "predictions_received": sum(counts.values()),
-        "latency_p50_ms": lat50, "latency_p99_ms": lat99,
+        "latency_p50_ms": 1e3 * latency.quantile_s(0.5), "latency_p99_ms": 1e3 * latency.quantile_s(0.99),
         "mavsdk_callback_drops": mavsdk_drops, "inbox_drops": inbox_drops, "udp_buffer_drops": udp_drops,
         "cpu_cores": cpu / wall, "peak_rss_mb": sum(peak_rss) / 2 ** 20, "wall_s": wall,
         "loop_cpus": loops if args.pin else [], "helper_cpus": helpers if args.pin else [],
