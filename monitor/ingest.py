@@ -55,7 +55,7 @@ log = logging.getLogger("uavmon.ingest")
 SOURCE_HANDOVER_S = 3.0
 READ_TIMEOUT_S = 0.2
 #: A UDP link with dense traffic is handed to MAVSDK at most this often (see ``_udp_reader``).
-HOLD_S = 0.005
+HOLD_S = 0.010
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)  # Linux
 #: Distinct unknown system ids remembered for the report (beyond: counted only).
 MAX_UNKNOWN_IDS_REPORTED = 64

@@ -42,7 +42,7 @@ STOP_TIMEOUT_S = 5.0
 #: write waits for the next, so that hundreds of messages a second cost it and the parent
 #: one write and one wake-up each few milliseconds rather than one per message; a quiet
 #: link waits for nothing (as ``monitor.ingest.HOLD_S`` for the datagrams).
-FORWARD_INTERVAL_S = 0.004
+FORWARD_INTERVAL_S = 0.008
 
 
 class IngestProcess:
