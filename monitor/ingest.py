@@ -364,7 +364,6 @@ class MavlinkIngest:
         accepted = []
         ok = 0
         now = time.monotonic()
-        received_s = time.time()
         for frame in frames:
             sid = frame.system_id
             if sid not in self._tracked and not self._admit(frame):
@@ -382,13 +381,13 @@ class MavlinkIngest:
             if sid in self._tapped:
                 accepted.append(frame.data)
             else:
-                self._hold(frame, received_s, accepted)
+                self._hold(frame, accepted)
         stats["frames"] += ok
         if accepted and self.mavsdk is not None:
             self.mavsdk.pass_received_raw_bytes(b"".join(accepted))
         return tail
 
-    def _hold(self, frame, received_s: float, accepted: list) -> None:
+    def _hold(self, frame, accepted: list) -> None:
         """Keep a frame of a system that has no tap yet (feed lock held). Its first frame,
         which makes MAVSDK create the system, and its heartbeats, which make MAVSDK report
         it (and so make its tap), go to MAVSDK at once too."""
@@ -401,7 +400,7 @@ class MavlinkIngest:
         if len(held) >= HELD_FRAMES:
             held.popleft()
             self.stats["held_frames_dropped"] += 1
-        held.append((frame, received_s))
+        held.append((frame, time.time()))
 
     def _release(self, sid: int, received: collections.deque | None) -> None:
         """``sid`` has its tap: what it sent so far goes to MAVSDK (again, for the frames that
@@ -496,7 +495,7 @@ class MavlinkIngest:
 def _callback(offer: Callable, received: collections.deque) -> Callable:
     """A MavlinkDirect subscriber that offers each message to an inbox, stamped with the time
     it arrived: now, or for the messages held until the tap existed, the ``(name, time)``
-    at the head of ``received`` (one a frame MAVSDK did not deliver left behind is skipped)."""
+    at the head of ``received`` (skipping any whose frame MAVSDK did not deliver)."""
     clock = time.time
 
     def on_message(msg, _ud):
