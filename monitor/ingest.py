@@ -15,13 +15,14 @@ is kept, the number of tracked system ids is bounded (a burst from hundreds of u
 is counted, not tracked), and two sources claiming one system id are noticed and reported.
 MAVSDK reports a new system only at a heartbeat, and a tap can subscribe to its messages only
 after that: a new system's frames wait (``HELD_FRAMES`` at most) until its tap exists, and then
-go to MAVSDK again from the first, carrying the times they were received, so that its first
-messages are neither lost nor stamped late.
+go to MAVSDK again from the first, so that its first messages are not lost.
 
 Each link is read by its own thread, so MAVSDK keeps being fed while the event loop is busy.
 A UDP link with dense traffic (a fleet) is handed over in gulps: what arrives within
 ``HOLD_S`` of the last hand-over waits until ``HOLD_S`` after it, so that each of the threads a
-datagram wakes serves several; receipt times are stamped at MAVSDK's delivery, after that.
+datagram wakes serves several. Every message is stamped with the time its bytes were read, before
+that wait: the reader puts ``(message name, time)`` on its system's queue as it hands a frame to
+MAVSDK, and the tap's callback takes them in order.
 MAVSDK callbacks only append to an ``Inbox`` (a bounded deque: full means counted drops) and,
 when the consumer sleeps, wake it with ``loop.call_soon_threadsafe``.
 """
@@ -61,7 +62,10 @@ SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)  # Linux
 MAX_UNKNOWN_IDS_REPORTED = 64
 #: Frames of a new system kept until its tap exists (beyond: the oldest dropped, counted).
 HELD_FRAMES = 256
-_SUBSCRIBED = {cls.id: cls.msgname for cls in mavlink2.mavlink_map.values() if cls.msgname in MESSAGES}
+#: Stamps kept per system for messages MAVSDK has not delivered yet (beyond: the oldest go).
+STAMPS_KEPT = 1024
+_MESSAGE_IDS = {cls.msgname: cls.id for cls in mavlink2.mavlink_map.values()
+                if cls.msgname in MESSAGES + LOCAL_MESSAGES}
 
 
 @dataclass(frozen=True)
@@ -169,7 +173,8 @@ class MavlinkIngest:
         self._owner: dict[int, tuple[str, float]] = {}
         self._taps: dict[int, _Tap] = {}
         self._held: dict[int, collections.deque] = {}  # new systems' frames, until tapped
-        self._tapped: set[int] = set()  # systems whose frames go straight to MAVSDK
+        # Tapped systems: their frames go straight to MAVSDK (None: a system not served).
+        self._stamps: dict[int, _Stamps | None] = {}
         self._local_taps: set[int] = set()
         self._sockets: list[socket.socket] = []
         self._threads: list[threading.Thread] = []
@@ -241,7 +246,7 @@ class MavlinkIngest:
             ancillary = 0
         fed_at = -math.inf
         while not self._threads_stop.is_set():
-            batch: list[tuple[bytes, str]] = []
+            batch: list[tuple[bytes, str, float]] = []
             try:
                 self._receive(sock, ancillary, link, batch)
                 # Traffic is dense (the last hand-over was under HOLD_S ago): gather what
@@ -265,7 +270,7 @@ class MavlinkIngest:
         for level, kind, value in cmsgs:
             if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(value) >= 4:
                 self.stats[f"udp_buffer_drops:{link.port}"] = int.from_bytes(value[:4], "little")
-        batch.append((data, f"udp:{addr[0]}:{addr[1]}"))
+        batch.append((data, f"udp:{addr[0]}:{addr[1]}", time.time()))
 
     def _tcp_reader(self, link: Link) -> None:
         name, backoff = f"tcp:{link.host}:{link.port}", 0.5
@@ -345,14 +350,15 @@ class MavlinkIngest:
         with self._feed_lock:
             return self._feed(data, source, stream)
 
-    def feed_datagrams(self, datagrams: list[tuple[bytes, str]]) -> None:
-        """``feed`` of several ``(datagram, source)`` in a row, still one MAVSDK call each:
-        joined into one buffer, MAVSDK's ``raw://`` connection lost some of their messages."""
+    def feed_datagrams(self, datagrams: list[tuple[bytes, str, float]]) -> None:
+        """``feed`` of several ``(datagram, source, received t_s)`` in a row, still one MAVSDK
+        call each: joined into one buffer, MAVSDK's ``raw://`` connection lost some of their
+        messages."""
         with self._feed_lock:
-            for data, source in datagrams:
-                self._feed(data, source, False)
+            for data, source, received_s in datagrams:
+                self._feed(data, source, False, received_s)
 
-    def _feed(self, data: bytes, source: str, stream: bool) -> bytes:
+    def _feed(self, data: bytes, source: str, stream: bool, received_s: float | None = None) -> bytes:
         frames, tail, garbage = split_frames(data)
         stats = self.stats
         stats["bytes_received"] += len(data)
@@ -364,6 +370,7 @@ class MavlinkIngest:
         accepted = []
         ok = 0
         now = time.monotonic()
+        received_s = time.time() if received_s is None else received_s
         for frame in frames:
             sid = frame.system_id
             if sid not in self._tracked and not self._admit(frame):
@@ -378,16 +385,19 @@ class MavlinkIngest:
                 continue
             self._owner[sid] = (source, now)
             ok += 1
-            if sid in self._tapped:
-                accepted.append(frame.data)
-            else:
-                self._hold(frame, accepted)
+            stamps = self._stamps.get(sid, _UNTAPPED)
+            if stamps is _UNTAPPED:
+                self._hold(frame, received_s, accepted)
+                continue
+            accepted.append(frame.data)
+            if stamps is not None:
+                stamps.add(frame, received_s)
         stats["frames"] += ok
         if accepted and self.mavsdk is not None:
             self.mavsdk.pass_received_raw_bytes(b"".join(accepted))
         return tail
 
-    def _hold(self, frame, accepted: list) -> None:
+    def _hold(self, frame, received_s: float, accepted: list) -> None:
         """Keep a frame of a system that has no tap yet (feed lock held). Its first frame,
         which makes MAVSDK create the system, and its heartbeats, which make MAVSDK report
         it (and so make its tap), go to MAVSDK at once too."""
@@ -400,19 +410,16 @@ class MavlinkIngest:
         if len(held) >= HELD_FRAMES:
             held.popleft()
             self.stats["held_frames_dropped"] += 1
-        held.append((frame, time.time()))
+        held.append((frame, received_s))
 
-    def _release(self, sid: int, received: collections.deque | None) -> None:
-        """``sid`` has its tap: what it sent so far goes to MAVSDK (again, for the frames that
-        went at once), and from now on its frames go straight there (feed lock held). The
-        tap's subscribed messages among them are put on ``received``, with their receipt
-        times, for the tap's callback to take in order."""
-        held = self._held.pop(sid, ())
-        self._tapped.add(sid)
-        for frame, received_s in held:
-            name = _SUBSCRIBED.get(frame.message_id)
-            if received is not None and name is not None and crc_ok(frame):
-                received.append((name, received_s))
+    def _release(self, sid: int, stamps: "_Stamps | None") -> None:
+        """``sid`` has its tap (``stamps``; None: not served): what it sent so far goes to
+        MAVSDK (again, for the frames that went at once), and from now on its frames go
+        straight there (feed lock held)."""
+        self._stamps[sid] = stamps
+        for frame, received_s in self._held.pop(sid, ()):
+            if stamps is not None:
+                stamps.add(frame, received_s)
             self.mavsdk.pass_received_raw_bytes(frame.data)  # one call each, as in feed_datagrams
 
     def _admit(self, frame) -> bool:
@@ -458,12 +465,12 @@ class MavlinkIngest:
                     self._taps[sid] = _Tap(system, _NoTap(), None)
                     self._release(sid, None)
                     continue
-                tap, received = MavlinkDirect(system), collections.deque()
-                on_message = _callback(inbox.offer, received)
+                tap, stamps = MavlinkDirect(system), _Stamps(MESSAGES)
+                on_message = _callback(inbox.offer, stamps.queue)
                 for name in MESSAGES:
                     tap.subscribe_message(name, on_message)
                 self._taps[sid] = _Tap(system, tap, on_message)
-                self._release(sid, received)
+                self._release(sid, stamps)
 
     def subscribe_local(self, system_id: int) -> bool:
         """Also deliver ``LOCAL_MESSAGES`` of ``system_id`` (a vehicle without a global
@@ -471,8 +478,10 @@ class MavlinkIngest:
         tap = self._taps.get(system_id)
         if tap is None or tap.callback is None or system_id in self._local_taps:
             return False
-        for name in LOCAL_MESSAGES:
-            tap.plugin.subscribe_message(name, tap.callback)
+        with self._feed_lock:  # their stamps from the first frame the tap will see
+            self._stamps[system_id].names.update({_MESSAGE_IDS[n]: n for n in LOCAL_MESSAGES})
+            for name in LOCAL_MESSAGES:
+                tap.plugin.subscribe_message(name, tap.callback)
         self._local_taps.add(system_id)
         return True
 
@@ -492,10 +501,30 @@ class MavlinkIngest:
         return out
 
 
+class _Stamps:
+    """When each of a tapped system's frames was read, for the messages its tap subscribes
+    to: ``(name, received t_s)`` in the order they went to MAVSDK, which delivers them in
+    that order. The feed adds (feed lock held), the tap's callback takes."""
+
+    __slots__ = ("names", "queue")
+
+    def __init__(self, names):
+        self.names = {_MESSAGE_IDS[n]: n for n in names}
+        self.queue: collections.deque = collections.deque(maxlen=STAMPS_KEPT)
+
+    def add(self, frame, received_s: float) -> None:
+        name = self.names.get(frame.message_id)
+        if name is not None:
+            self.queue.append((name, received_s))
+
+
+_UNTAPPED = object()
+
+
 def _callback(offer: Callable, received: collections.deque) -> Callable:
     """A MavlinkDirect subscriber that offers each message to an inbox, stamped with the time
-    it arrived: now, or for the messages held until the tap existed, the ``(name, time)``
-    at the head of ``received`` (skipping any whose frame MAVSDK did not deliver)."""
+    its bytes were read: the ``(name, time)`` at the head of ``received``, skipping any whose
+    frame MAVSDK did not deliver (a bad checksum); now, if there is none."""
     clock = time.time
 
     def on_message(msg, _ud):

@@ -235,6 +235,27 @@ def test_a_new_vehicles_first_messages_wait_for_its_tap():
     assert 11 not in inboxes and report["held_frames_dropped"] == 300 - HELD_FRAMES
 
 
+def test_messages_carry_the_time_their_datagram_was_read():
+    """Not the time MAVSDK delivered them, after the reader's hold; a frame MAVSDK drops (a
+    bad checksum) leaves the stamps of the others in place."""
+    t0 = time.time() - 5.0
+    bad = bytearray(burst(9, 3))
+    bad[-1] ^= 0xFF  # the position's checksum
+
+    async def feed(ingest):
+        ingest.feed(burst(9, 0), "udp:a")
+        await asyncio.sleep(0.3)  # its tap
+        ingest.feed_datagrams([(burst(9, k), "udp:a", t0 + k) for k in (1, 2)]
+                              + [(bytes(bad), "udp:a", t0 + 3)]
+                              + [(burst(9, k), "udp:a", t0 + k) for k in (4, 5)])
+
+    _, inboxes = asyncio.run(_run(ServiceConfig(mavlink=()), feed))
+    items = [(n, t) for t, _, n, _ in inboxes[9]._items][2:]  # after the first burst
+    assert items == [(n, t0 + k) for k in (1, 2) for n in ("HEARTBEAT", "GLOBAL_POSITION_INT")] + [
+        ("HEARTBEAT", t0 + 3)] + [(n, t0 + k) for k in (4, 5) for n in ("HEARTBEAT", "GLOBAL_POSITION_INT")]
+    assert _positions(inboxes[9]) == [0, 100, 200, 400, 500]
+
+
 def test_ingest_child_outbox_is_bounded_and_counts_per_vehicle():
     import os
 
