@@ -18,9 +18,9 @@ after that: a new system's frames wait (``HELD_FRAMES`` at most) until its tap e
 go to MAVSDK again from the first, so that its first messages are not lost.
 
 Each link is read by its own thread, so MAVSDK keeps being fed while the event loop is busy.
-A UDP link with dense traffic (a fleet) is handed over in gulps: what arrives within
-``HOLD_S`` of the last hand-over waits until ``HOLD_S`` after it, so that each of the threads a
-datagram wakes serves several. Every message is stamped with the time its bytes were read, before
+A UDP link with dense traffic (a fleet: over ``DENSE_DATAGRAMS_S``) is handed over in gulps:
+what arrives within ``HOLD_S`` of the last hand-over waits until ``HOLD_S`` after it, so that
+each of the threads a datagram wakes serves several. Every message is stamped with the time its bytes were read, before
 that wait: the reader puts ``(message name, time)`` on its system's queue as it hands a frame to
 MAVSDK, and the tap's callback takes them in order.
 MAVSDK callbacks only append to an ``Inbox`` (a bounded deque: full means counted drops) and,
@@ -57,6 +57,10 @@ SOURCE_HANDOVER_S = 3.0
 READ_TIMEOUT_S = 0.2
 #: A UDP link with dense traffic is handed to MAVSDK at most this often (see ``_udp_reader``).
 HOLD_S = 0.010
+#: Dense: more datagrams a second than this (25 vehicles at 10 Hz), counted over ``RATE_WINDOW_S``.
+#: Below it the hold saves no CPU worth its latency, and a datagram goes to MAVSDK at once.
+DENSE_DATAGRAMS_S = 250.0
+RATE_WINDOW_S = 0.5
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)  # Linux
 #: Distinct unknown system ids remembered for the report (beyond: counted only).
 MAX_UNKNOWN_IDS_REPORTED = 64
@@ -179,6 +183,7 @@ class MavlinkIngest:
         self._sockets: list[socket.socket] = []
         self._threads: list[threading.Thread] = []
         self._threads_stop = threading.Event()
+        self._dense_links: set[int] = set()  # ports of the UDP links with dense traffic
         self._feed_lock = threading.Lock()
         self.mavsdk = None
         self.stats = collections.Counter()
@@ -245,13 +250,14 @@ class MavlinkIngest:
         except OSError:
             ancillary = 0
         fed_at = -math.inf
+        counted, window_end = 0, time.monotonic() + RATE_WINDOW_S
         while not self._threads_stop.is_set():
             batch: list[tuple[bytes, str, float]] = []
             try:
                 self._receive(sock, ancillary, link, batch)
-                # Traffic is dense (the last hand-over was under HOLD_S ago): gather what
+                # Traffic is dense and the last hand-over was under HOLD_S ago: gather what
                 # else arrives until HOLD_S after it, and hand it all over together.
-                hold_until = fed_at + HOLD_S
+                hold_until = fed_at + HOLD_S if link.port in self._dense_links else -math.inf
                 while (left := hold_until - time.monotonic()) > 0 and select.select([sock], [], [], left)[0]:
                     self._receive(sock, ancillary, link, batch)
             except socket.timeout:
@@ -264,6 +270,16 @@ class MavlinkIngest:
                 if batch:
                     self.feed_datagrams(batch)
                     fed_at = time.monotonic()
+                counted += len(batch)
+                if (now := time.monotonic()) >= window_end:
+                    rate = counted / (now - window_end + RATE_WINDOW_S)
+                    (self._dense_links.add if rate > DENSE_DATAGRAMS_S else self._dense_links.discard)(link.port)
+                    counted, window_end = 0, now + RATE_WINDOW_S
+
+    @property
+    def dense(self) -> bool:
+        """Whether a UDP link has dense traffic (and its datagrams wait for ``HOLD_S``)."""
+        return bool(self._dense_links)
 
     def _receive(self, sock: socket.socket, ancillary: int, link: Link, batch: list) -> None:
         data, cmsgs, _flags, addr = sock.recvmsg(65536, ancillary)

@@ -38,10 +38,10 @@ RESTART_S = 1.0
 #: The child sends its counters this often (``report`` between two of them is that old).
 REPORT_INTERVAL_S = 1.0
 STOP_TIMEOUT_S = 5.0
-#: The child writes at most this often: what its taps receive within that time of the last
-#: write waits for the next, so that hundreds of messages a second cost it and the parent
-#: one write and one wake-up each few milliseconds rather than one per message; a quiet
-#: link waits for nothing (as ``monitor.ingest.HOLD_S`` for the datagrams).
+#: While a link has dense traffic (``MavlinkIngest.dense``) the child writes at most this
+#: often: what its taps receive within that time of the last write waits for the next, so
+#: that thousands of messages a second cost it and the parent one write and one wake-up each
+#: few milliseconds rather than one per message; otherwise it writes at once.
 FORWARD_INTERVAL_S = 0.008
 
 
@@ -198,6 +198,7 @@ class _Outbox:
         self.dropped: collections.Counter = collections.Counter()
         self.sent = self.written = 0  # control messages (each counter has one writing thread)
         self.wake = threading.Event()
+        self.busy: Callable[[], bool] = lambda: True  # whether to gather (see FORWARD_INTERVAL_S)
         self.thread = threading.Thread(target=self._run, name="uavmon-ingest-out", daemon=True)
 
     def add(self, event: tuple) -> None:
@@ -233,7 +234,7 @@ class _Outbox:
         while True:
             self.wake.wait()
             hold = last_write + FORWARD_INTERVAL_S - time.monotonic()
-            if hold > 0:  # busy: gather until then, for one write and one wake-up of the parent
+            if hold > 0 and self.busy():  # gather until then, for one write and one wake-up of the parent
                 time.sleep(hold)
             last_write = time.monotonic()
             self.wake.clear()
@@ -299,6 +300,7 @@ async def _child(cfg: ServiceConfig, inp: int, out_fd: int) -> None:
 
     wanted_local: set[int] = set()
     ingest = MavlinkIngest(cfg, on_system)
+    out.busy = lambda: ingest.dense
     try:
         await ingest.start()
     except MonitorError as e:

@@ -185,18 +185,23 @@ def test_dense_udp_traffic_reaches_mavsdk_whole(udp_port):
     sender.bind(("127.0.0.1", 0))
     vehicles = range(1, 41)
 
+    dense = []
+
     async def feed(ingest):
-        for sid in vehicles:  # discovery first: MAVSDK taps a system once it has seen it
-            sender.sendto(burst(sid, 0), ("127.0.0.1", udp_port))
-        await asyncio.sleep(0.5)
+        for _ in range(10):  # 800 datagrams a second: dense, so the reader holds from now on
+            for sid in vehicles:
+                sender.sendto(burst(sid, 0), ("127.0.0.1", udp_port))
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(0.3)
         for k in range(1, 21):
             for sid in vehicles:
                 sender.sendto(burst(sid, k), ("127.0.0.1", udp_port))
             await asyncio.sleep(0.004)
+        dense.append(ingest.dense)
 
     cfg = ServiceConfig(mavlink=(f"udpin://127.0.0.1:{udp_port}",))
     report, inboxes = asyncio.run(_run(cfg, feed))
-    assert sorted(inboxes) == list(vehicles)
+    assert sorted(inboxes) == list(vehicles) and dense == [True]
     for sid, box in inboxes.items():
         ticks = {t // 100 for t in _positions(box)}
         assert set(range(1, 21)) <= ticks, (sid, sorted(ticks))
@@ -254,6 +259,23 @@ def test_messages_carry_the_time_their_datagram_was_read():
     assert items == [(n, t0 + k) for k in (1, 2) for n in ("HEARTBEAT", "GLOBAL_POSITION_INT")] + [
         ("HEARTBEAT", t0 + 3)] + [(n, t0 + k) for k in (4, 5) for n in ("HEARTBEAT", "GLOBAL_POSITION_INT")]
     assert _positions(inboxes[9]) == [0, 100, 200, 400, 500]
+
+
+def test_a_quiet_link_is_not_held(udp_port):
+    """Ten vehicles at 10 Hz (100 datagrams a second) are handed to MAVSDK as they come."""
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sender.bind(("127.0.0.1", 0))
+    dense = []
+
+    async def feed(ingest):
+        for k in range(8):
+            for sid in range(1, 11):
+                sender.sendto(burst(sid, k), ("127.0.0.1", udp_port))
+                await asyncio.sleep(0.01)
+        dense.append(ingest.dense)
+
+    asyncio.run(_run(ServiceConfig(mavlink=(f"udpin://127.0.0.1:{udp_port}",)), feed))
+    assert dense == [False]
 
 
 def test_ingest_child_outbox_is_bounded_and_counts_per_vehicle():
