@@ -20,9 +20,9 @@ go to MAVSDK again from the first, so that its first messages are not lost.
 Each link is read by its own thread, so MAVSDK keeps being fed while the event loop is busy.
 A UDP link with dense traffic (a fleet: over ``DENSE_DATAGRAMS_S``) is handed over in gulps:
 what arrives within ``HOLD_S`` of the last hand-over waits until ``HOLD_S`` after it, so that
-each of the threads a datagram wakes serves several. Every message is stamped with the time its bytes were read, before
-that wait: the reader puts ``(message name, time)`` on its system's queue as it hands a frame to
-MAVSDK, and the tap's callback takes them in order.
+each of the threads a datagram wakes serves several. Every message is stamped with the time its
+bytes were read, before that wait: the reader puts ``(message name, time)`` on its system's queue
+as it hands a frame to MAVSDK, and the tap's callback takes them in order.
 MAVSDK callbacks only append to an ``Inbox`` (a bounded deque: full means counted drops) and,
 when the consumer sleeps, wake it with ``loop.call_soon_threadsafe``.
 """
@@ -272,8 +272,10 @@ class MavlinkIngest:
                     fed_at = time.monotonic()
                 counted += len(batch)
                 if (now := time.monotonic()) >= window_end:
-                    rate = counted / (now - window_end + RATE_WINDOW_S)
-                    (self._dense_links.add if rate > DENSE_DATAGRAMS_S else self._dense_links.discard)(link.port)
+                    if counted / (now - window_end + RATE_WINDOW_S) > DENSE_DATAGRAMS_S:
+                        self._dense_links.add(link.port)
+                    else:
+                        self._dense_links.discard(link.port)
                     counted, window_end = 0, now + RATE_WINDOW_S
 
     @property
@@ -495,7 +497,7 @@ class MavlinkIngest:
         if tap is None or tap.callback is None or system_id in self._local_taps:
             return False
         with self._feed_lock:  # their stamps from the first frame the tap will see
-            self._stamps[system_id].names.update({_MESSAGE_IDS[n]: n for n in LOCAL_MESSAGES})
+            self._stamps[system_id].subscribe(LOCAL_MESSAGES)
             for name in LOCAL_MESSAGES:
                 tap.plugin.subscribe_message(name, tap.callback)
         self._local_taps.add(system_id)
@@ -525,8 +527,12 @@ class _Stamps:
     __slots__ = ("names", "queue")
 
     def __init__(self, names):
-        self.names = {_MESSAGE_IDS[n]: n for n in names}
+        self.names: dict[int, str] = {}
         self.queue: collections.deque = collections.deque(maxlen=STAMPS_KEPT)
+        self.subscribe(names)
+
+    def subscribe(self, names) -> None:
+        self.names.update({_MESSAGE_IDS[n]: n for n in names})
 
     def add(self, frame, received_s: float) -> None:
         name = self.names.get(frame.message_id)
