@@ -19,25 +19,27 @@ _SCALE = 1.0 / math.log(RATIO)
 class LatencyHistogram:
     def __init__(self, counts: dict[int, int] | None = None):
         self.counts: dict[int, int] = {int(k): c for k, c in (counts or {}).items()}  # JSON: str keys
-        self.n = sum(self.counts.values())
+
+    @property
+    def n(self) -> int:
+        return sum(self.counts.values())
 
     def add(self, latency_s: float) -> None:
         k = int(math.log(latency_s / BASE_S) * _SCALE) + 1 if latency_s > BASE_S else 0
         self.counts[k] = self.counts.get(k, 0) + 1
-        self.n += 1
 
     def merge(self, other: "LatencyHistogram") -> None:
         for k, c in other.counts.items():
             self.counts[k] = self.counts.get(k, 0) + c
-        self.n += other.n
 
     def quantile_s(self, q: float) -> float:
         """The ``q`` quantile (the upper edge of its bin); NaN with nothing added."""
-        if not self.n:
+        n = self.n
+        if not n:
             return math.nan
-        rank, seen = q * self.n, 0
+        rank, seen = q * n, 0
         for k in sorted(self.counts):
             seen += self.counts[k]
-            if seen > rank or seen == self.n:
+            if seen > rank or seen == n:
                 return BASE_S * RATIO ** k
         return math.nan  # not reached
