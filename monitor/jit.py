@@ -3,7 +3,7 @@
 A worker spends its time on one vehicle update after another, each a few dozen numpy calls
 on arrays of a few dozen rows, where the calls cost more than the arithmetic. The hot
 parts (``plugins.kinematics``, the state-aware candidates, ``kalman.arcs``, the envelope's
-online check and normals, the preprocessing's Newton table, the window features, the SVM
+online check and normals, the whole streaming preprocessing, the window features, the SVM
 decisions, the prediction message's numbers) are therefore plain loops compiled by numba. ``cache=True`` writes the
 machine code beside each module (``__pycache__/*.nbi``, ``*.nbc``; numba falls back to a
 per-user folder where that is not writable), so only the first process after an install

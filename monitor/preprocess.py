@@ -73,7 +73,7 @@ from .errors import ConfigError, TelemetryRejected
 from .geo import LocalFrame
 from .jit import compiled
 from .messages import TelemetrySample
-from .track import Track
+from .track import COLUMNS, Track
 
 #: Samples whose intervals give the link rate (median).
 RATE_WINDOW = 15
@@ -244,72 +244,45 @@ def choose_nodes(times: list[float], newest: int, count: int = 4) -> list[int]:
 
 
 # ---------------------------------------------------------------------------------------
-# The streaming class
+# The streaming kernel
 # ---------------------------------------------------------------------------------------
+# ``StreamingPreprocessor`` keeps its state in a few arrays and hands each sample to one
+# compiled call (``_advance``), which does everything between the sample's time and the
+# grid rows: the gates, the restarts, the tracker and the rows. Its arithmetic is the
+# plain-Python version's, in the same order.
 
-class _Window:
-    """Sliding window of accepted residual vectors for the 3σ rule (running sums, O(1)).
+#: ``counts`` keys; the integer state ``_I`` holds them first, in this order.
+COUNT_KEYS = ("accepted", "rows", "repaired", "gps_jump", "out_of_order", "pressure_outlier",
+              "attitude_outlier", "gaps", "reacquired", "rate_changes", "clock_resync", "restarts")
+(_C_ACCEPTED, _C_ROWS, _C_REPAIRED, _C_GPS_JUMP, _C_OUT_OF_ORDER, _C_PRESSURE, _C_ATTITUDE,
+ _C_GAPS, _C_REACQUIRED, _C_RATE, _C_CLOCK, _C_RESTARTS) = range(len(COUNT_KEYS))
+_I_N = len(COUNT_KEYS)      # accepted samples held in _T / _R
+_I_RESET = _I_N + 1         # set by a restart: reset the track before appending the rows
+_I_WIN = _I_N + 2           # per 3σ window (position, pressure, attitude): size, oldest, appended
+_NI = _I_WIN + 9
+_W_POS, _W_PRESS, _W_ATT = 0, 1, 2
 
-    Values are sequences of ``width`` floats; the sums are kept as Python floats (the same
-    element-wise additions as numpy's, without its per-call cost on 3-element arrays)."""
+# Float state ``_S``: the segment (reset by a restart) first, then what outlives restarts.
+_S_GRID_NEXT, _S_LAST_ACCEPT, _S_REJECTED, _S_VEL_TRUSTED, _S_VEL_MISMATCH = 0, 1, 2, 3, 4
+_S_HAS_AB, _S_AB_POS, _S_AB_VEL = 5, 6, 9        # α-β tracker: position (3), velocity (3)
+_S_HAS_Y, _S_Y, _S_U, _S_ZB_PREV = 12, 13, 15, 16  # smoothed e, n (2); fused altitude; last baro
+_S_HAS_ATT, _S_ATT = 17, 18                      # smoothed attitude (3)
+_S_HAS_ROW = 21
+_S_PRESS_REJ = 22                                # has, t, press, vu of the last pressure outlier
+_S_SEGMENT = 26
+_S_SHADOW = 26                                   # has, t, position (3), velocity (3), since
+_S_GRID_STEP = 35
+_NS = 36
 
-    def __init__(self, width: int):
-        self.values: deque = deque()
-        self.width = width
-        self._sum = [0.0] * width
-        self._sq = [0.0] * width
-        self._appended = 0
+# Options ``_P``.
+(_P_BASE_STEP, _P_MAX_GAP, _P_SIGMA_K, _P_POS_FLOOR, _P_ALT_FLOOR, _P_ACCEL_SLACK,
+ _P_REACQUIRE, _P_SMOOTH_TAU, _P_SMOOTH_THRESHOLD, _P_BARO_TAU) = range(10)
 
-    def append(self, value) -> None:
-        self.values.append(value)
-        s, q = self._sum, self._sq
-        for i, v in enumerate(value):
-            s[i] += v
-            q[i] += v * v
-        if len(self.values) > SIGMA_WINDOW:
-            old = self.values.popleft()
-            for i, v in enumerate(old):
-                s[i] -= v
-                q[i] -= v * v
-            self._appended += 1
-            if self._appended % SIGMA_WINDOW == 0:  # shed accumulated rounding
-                arr = np.asarray(self.values, dtype=float)
-                self._sum, self._sq = arr.sum(axis=0).tolist(), (arr * arr).sum(axis=0).tolist()
-
-    def bounds(self, k: float, floor):
-        """``sigma_bounds`` of the window (the floors alone, doubled, while it fills), as
-        lists ``(low, high)``; ``floor`` holds one half-width floor per component."""
-        n = len(self.values)
-        if n < SIGMA_MIN_COUNT:
-            return [-f * 2.0 for f in floor], [f * 2.0 for f in floor]
-        low, high = [], []
-        for s, q, f in zip(self._sum, self._sq, floor):
-            mean = s / n
-            half = max(k * math.sqrt(max(q / n - mean * mean, 0.0)), f)
-            low.append(mean - half)
-            high.append(mean + half)
-        return low, high
-
-    def rms(self) -> list[float]:
-        n = len(self.values)
-        if n < SIGMA_MIN_COUNT:
-            return [math.nan] * self.width
-        return [math.sqrt(max(q / n, 0.0)) for q in self._sq]
-
-
-def _inside(values, low, high, slack: float) -> bool:
-    """Every value within ``[low − slack, high + slack]`` (False for NaN)."""
-    for v, lo, hi in zip(values, low, high):
-        if not (v >= lo - slack and v <= hi + slack):
-            return False
-    return True
-
-
-def _finite(values) -> bool:
-    for v in values:
-        if not math.isfinite(v):
-            return False
-    return True
+#: Accepted samples kept (trimmed by TRIM_SAMPLES beyond KEEP_SAMPLES: ≥ 2·max_gap at 10 Hz
+#: plus room for node selection).
+KEEP_SAMPLES = 120
+TRIM_SAMPLES = 40
+_TWO_PI = 2.0 * math.pi
 
 
 @compiled
@@ -334,6 +307,515 @@ def _newton_rows(tn, rows, xs):
     return out
 
 
+@compiled
+def _reset_segment(S, I, WS):
+    I[_I_N] = 0
+    for w in range(3):
+        I[_I_WIN + 3 * w] = 0
+        I[_I_WIN + 3 * w + 1] = 0
+        I[_I_WIN + 3 * w + 2] = 0
+    WS[:] = 0.0
+    S[:_S_SEGMENT] = 0.0
+    S[_S_GRID_NEXT] = math.nan
+    S[_S_LAST_ACCEPT] = -math.inf
+    S[_S_VEL_TRUSTED] = 1.0       # until the positions disagree with the velocity
+    S[_S_VEL_MISMATCH] = math.nan
+    S[_S_U] = math.nan
+    S[_S_ZB_PREV] = math.nan
+
+
+@compiled
+def _restart(S, I, WS, reason):
+    I[reason] += 1
+    I[_C_RESTARTS] += 1
+    I[_I_RESET] = 1
+    _reset_segment(S, I, WS)
+
+
+@compiled
+def _win_append(I, WV, WS, w, value, width):
+    """Append to 3σ window ``w`` (running sums, O(1); the sums are taken again from the
+    values every SIGMA_WINDOW appends to shed accumulated rounding)."""
+    b = _I_WIN + 3 * w
+    n, head = I[b], I[b + 1]
+    slot = (head + n) % SIGMA_WINDOW
+    full = n == SIGMA_WINDOW
+    old = WV[w, slot].copy()
+    for i in range(width):
+        WS[w, 0, i] += value[i]
+        WS[w, 1, i] += value[i] * value[i]
+        WV[w, slot, i] = value[i]
+    if not full:
+        I[b] = n + 1
+        return
+    for i in range(width):
+        WS[w, 0, i] -= old[i]
+        WS[w, 1, i] -= old[i] * old[i]
+    I[b + 1] = (head + 1) % SIGMA_WINDOW
+    I[b + 2] += 1
+    if I[b + 2] % SIGMA_WINDOW == 0:
+        for i in range(width):
+            s, q = 0.0, 0.0
+            for j in range(SIGMA_WINDOW):
+                v = WV[w, (head + 1 + j) % SIGMA_WINDOW, i]
+                s += v
+                q += v * v
+            WS[w, 0, i], WS[w, 1, i] = s, q
+
+
+@compiled
+def _win_bounds(I, WS, w, k, floor, width, low, high):
+    """The window's ``sigma_bounds`` with a half-width of at least ``floor`` (the floors
+    alone, doubled, while it holds fewer than SIGMA_MIN_COUNT values)."""
+    n = I[_I_WIN + 3 * w]
+    for i in range(width):
+        f = floor[i]
+        if n < SIGMA_MIN_COUNT:
+            low[i], high[i] = -f * 2.0, f * 2.0
+            continue
+        mean = WS[w, 0, i] / n
+        var = WS[w, 1, i] / n - mean * mean
+        half = k * math.sqrt(var if var > 0.0 else 0.0)
+        if f > half:
+            half = f
+        low[i], high[i] = mean - half, mean + half
+
+
+@compiled
+def _inside(values, low, high, width, slack):
+    """Every value within ``[low − slack, high + slack]`` (False for NaN)."""
+    for i in range(width):
+        if not (values[i] >= low[i] - slack and values[i] <= high[i] + slack):
+            return False
+    return True
+
+
+@compiled
+def _all_finite(a, lo, hi):
+    for i in range(lo, hi):
+        if not math.isfinite(a[i]):
+            return False
+    return True
+
+
+@compiled
+def _baro(press_hpa):
+    """Scalar ``pressure_altitude_m`` (formula (2))."""
+    return 4.43e4 * (1.0 - (press_hpa / 1013.25) ** (1.0 / 5.256))
+
+
+@compiled
+def _coefficient(d, threshold, m_min):
+    """Scalar ``adaptive_coefficient`` with ``m_max`` 1."""
+    if d <= threshold:
+        return m_min
+    return m_min + (1.0 - m_min) * (1.0 - threshold / d)
+
+
+@compiled
+def _at_least(x, floor):
+    """``max(x, floor)`` as Python has it: ``x`` unless ``floor`` is larger (NaN stays)."""
+    return floor if floor > x else x
+
+
+@compiled
+def _last_valid(R, n, a, b):
+    """Index of the newest of the last 8 accepted samples whose channels a:b are finite."""
+    for j in range(n - 1, max(-1, n - 9), -1):
+        if _all_finite(R[j], a, b):
+            return j
+    return -1
+
+
+@compiled
+def _nodes(T, lo, newest, idx):
+    """``choose_nodes`` over ``T[lo:]``: absolute indices, newest first, into ``idx``."""
+    idx[0] = newest
+    if newest == lo:
+        return 1
+    idx[1] = newest - 1
+    count = 2
+    spacing = T[newest] - T[newest - 1]
+    j = newest - 2
+    while count < 4 and j >= lo:
+        if T[idx[count - 1]] - T[j] >= 0.999 * spacing:
+            idx[count] = j
+            count += 1
+        j -= 1
+    return count
+
+
+@compiled
+def _gate_position(S, I, T, R, WS, P, raw, t, resid):
+    """Whether the position is inside its 3σ interval; its residual into ``resid``."""
+    n = I[_I_N]
+    dt = t - T[n - 1]
+    floor = np.array([P[_P_POS_FLOOR], P[_P_POS_FLOOR], P[_P_ALT_FLOOR]])
+    low, high = np.empty(3), np.empty(3)
+    _win_bounds(I, WS, _W_POS, P[_P_SIGMA_K], floor, 3, low, high)
+    # A trapezoid of reported velocities is exact for constant acceleration, so only a
+    # little slack is needed with them; the α-β fallback lags a manoeuvre.
+    v_rep = S[_S_VEL_TRUSTED] != 0.0 and _all_finite(R[n - 1], 3, 6) and _all_finite(raw, 3, 6)
+    accel = 0.5 if v_rep else P[_P_ACCEL_SLACK]
+    for i in range(3):
+        v = 0.5 * (R[n - 1, 3 + i] + raw[3 + i]) if v_rep else S[_S_AB_VEL + i]
+        resid[i] = raw[i] - (R[n - 1, i] + v * dt)
+    ok = _inside(resid, low, high, 3, accel * dt * dt)
+    if not ok and n < 10:
+        # Warm-up: whether the reported velocity can be trusted is not known yet.
+        if n < 3:
+            for i in range(3):
+                resid[i] = resid[i] * 0.0
+            return True
+        alt = np.empty(3)
+        for i in range(3):
+            alt[i] = raw[i] - (R[n - 1, i] + S[_S_AB_VEL + i] * dt)
+        if _inside(alt, low, high, 3, P[_P_ACCEL_SLACK] * dt * dt):
+            resid[:] = alt
+            return True
+    return ok
+
+
+@compiled
+def _gate_channels(S, I, T, R, WV, WS, P, raw, t):
+    """Blank a pressure or attitude value outside its 3σ interval (then repaired)."""
+    n = I[_I_N]
+    k = P[_P_SIGMA_K]
+    a_slack = P[_P_ACCEL_SLACK]
+    low, high, r = np.empty(3), np.empty(3), np.empty(3)
+    j = _last_valid(R, n, 9, 10)
+    if math.isfinite(raw[9]) and j >= 0:
+        dt = t - T[j]
+        dz = _baro(raw[9]) - _baro(R[j, 9])
+        vu = raw[5] if math.isfinite(raw[5]) and S[_S_VEL_TRUSTED] != 0.0 else S[_S_AB_VEL + 2]
+        r[0] = dz - vu * dt
+        _win_bounds(I, WS, _W_PRESS, k, np.array([2.0]), 1, low, high)
+        slack = a_slack * dt * dt
+        if r[0] < low[0] - slack or r[0] > high[0] + slack:
+            consistent = False
+            if S[_S_PRESS_REJ] != 0.0:
+                dt0 = t - S[_S_PRESS_REJ + 1]
+                r0 = _baro(raw[9]) - _baro(S[_S_PRESS_REJ + 2]) - S[_S_PRESS_REJ + 3] * dt0
+                s0 = a_slack * dt0 * dt0
+                consistent = low[0] - s0 <= r0 <= high[0] + s0
+            if consistent:
+                # Two outliers in a row that agree with each other: the reference was
+                # the odd one (e.g. a pressure held over from before a dropout).
+                S[_S_PRESS_REJ] = 0.0
+            else:
+                S[_S_PRESS_REJ], S[_S_PRESS_REJ + 1] = 1.0, t
+                S[_S_PRESS_REJ + 2], S[_S_PRESS_REJ + 3] = raw[9], vu
+                raw[9] = math.nan
+                I[_C_PRESSURE] += 1
+        else:
+            S[_S_PRESS_REJ] = 0.0
+            _win_append(I, WV, WS, _W_PRESS, r, 1)
+    j = _last_valid(R, n, 6, 9)
+    if j >= 0 and _all_finite(raw, 6, 9):
+        dt = t - T[j]
+        for i in range(3):
+            r[i] = (raw[6 + i] - R[j, 6 + i] + math.pi) % _TWO_PI - math.pi  # wrap_pi
+        f = 0.3 + 1.5 * dt
+        _win_bounds(I, WS, _W_ATT, k, np.array([f, f, f]), 3, low, high)
+        if not _inside(r, low, high, 3, 0.0):
+            raw[6:9] = math.nan
+            I[_C_ATTITUDE] += 1
+        else:
+            _win_append(I, WV, WS, _W_ATT, r, 3)
+
+
+@compiled
+def _shadow_from_baseline(S, T, R, n, t):
+    """The baseline a re-acquisition abandons, dead-reckoned to ``t``."""
+    trusted = S[_S_VEL_TRUSTED] != 0.0 and _all_finite(R[n - 1], 3, 6)
+    S[_S_SHADOW], S[_S_SHADOW + 1], S[_S_SHADOW + 8] = 1.0, t, t
+    for i in range(3):
+        v = R[n - 1, 3 + i] if trusted else S[_S_AB_VEL + i]
+        S[_S_SHADOW + 2 + i] = R[n - 1, i] + v * (t - T[n - 1])
+        S[_S_SHADOW + 5 + i] = v
+
+
+@compiled
+def _advance_shadow(S, raw, t):
+    if S[_S_SHADOW] == 0.0:
+        return
+    t0, since = S[_S_SHADOW + 1], S[_S_SHADOW + 8]
+    if t - since > SHADOW_KEEP_S:
+        S[_S_SHADOW] = 0.0
+        return
+    trusted = S[_S_VEL_TRUSTED] != 0.0 and _all_finite(raw, 3, 6)
+    for i in range(3):
+        v = S[_S_SHADOW + 5 + i]
+        v1 = raw[3 + i] if trusted else v
+        S[_S_SHADOW + 2 + i] += 0.5 * (v + v1) * (t - t0)
+        S[_S_SHADOW + 5 + i] = v1
+    S[_S_SHADOW + 1] = t
+
+
+@compiled
+def _shadow_fits(S, P, raw):
+    """The position is back on the abandoned baseline."""
+    return (S[_S_SHADOW] != 0.0 and abs(raw[0] - S[_S_SHADOW + 2]) < P[_P_POS_FLOOR]
+            and abs(raw[1] - S[_S_SHADOW + 3]) < P[_P_POS_FLOOR]
+            and abs(raw[2] - S[_S_SHADOW + 4]) < P[_P_ALT_FLOOR])
+
+
+@compiled
+def _update_tracker(S, raw, dt, n):
+    """The position-only α-β tracker, and whether the reported velocity agrees with it."""
+    if S[_S_HAS_AB] == 0.0:
+        S[_S_HAS_AB] = 1.0
+        S[_S_AB_POS:_S_AB_POS + 3] = raw[0:3]
+        return
+    alpha, beta = 0.5, 0.15
+    gain = beta / _at_least(dt, 1e-3)
+    for i in range(3):
+        pred = S[_S_AB_POS + i] + S[_S_AB_VEL + i] * dt
+        innov = raw[i] - pred
+        S[_S_AB_POS + i] = pred + alpha * innov
+        S[_S_AB_VEL + i] = S[_S_AB_VEL + i] + gain * innov
+    if _all_finite(raw, 3, 6):
+        ve, vn = S[_S_AB_VEL], S[_S_AB_VEL + 1]
+        de, dn = raw[3] - ve, raw[4] - vn
+        mismatch = math.sqrt(de * de + dn * dn)
+        tol = 3.0 + 0.3 * math.sqrt(ve * ve + vn * vn)
+        g = 1.0 - math.exp(-dt / 2.0)
+        m = S[_S_VEL_MISMATCH]
+        m = mismatch if not math.isfinite(m) else m + g * (mismatch - m)
+        S[_S_VEL_MISMATCH] = m
+        S[_S_VEL_TRUSTED] = 1.0 if (n < 10 or m < tol) else 0.0
+    else:
+        S[_S_VEL_TRUSTED] = 0.0
+        S[_S_VEL_MISMATCH] = math.nan
+
+
+@compiled
+def _interpolate(T, R, n, grid_t, k, max_gap, rows):
+    """Raw channels at ``grid_t[:k]`` by Newton cubics (§II-B.2) through accepted samples.
+
+    Fast path: one table over all channels on the common nodes. A group with a blank
+    value among those nodes (a channel outlier, a message not sent) gets its own nodes
+    among its valid samples; a group silent for longer than ``max_gap_s`` stays NaN.
+    """
+    newest = n - 1
+    if k == 1 and abs(grid_t[0] - T[newest]) < 1e-4:
+        rows[0, :_RAW_WIDTH] = R[newest]
+        return
+    lo = max(0, newest - NODE_HISTORY)
+    idx = np.empty(4, np.int64)
+    m = _nodes(T, lo, newest, idx)
+    yn = np.empty((m, _RAW_WIDTH))
+    tn = np.empty(m)
+    for i in range(m):
+        yn[i] = R[idx[i]]
+        tn[i] = T[idx[i]]
+    xs = np.empty(k)
+    for i in range(k):
+        xs[i] = grid_t[i] if grid_t[i] < tn[0] else tn[0]  # held, never extrapolated
+    if m == 1:
+        for i in range(k):
+            rows[i, :_RAW_WIDTH] = yn[0]
+    else:
+        rows[:k, :_RAW_WIDTH] = _newton_rows(tn, yn, xs)
+    if np.isfinite(yn).all():
+        return  # no blank value among the nodes (the usual case)
+    valid = np.empty(n - lo, np.int64)
+    vt = np.empty(n - lo)
+    for a, b in ((0, 3), (3, 6), (6, 9), (9, 10), (10, 13), (13, 16)):
+        n_finite = 0
+        for i in range(m):
+            if math.isfinite(yn[i, a]):
+                n_finite += 1
+        if n_finite == m or n_finite == 0:
+            continue  # all valid, or absent from every node (stays NaN)
+        nv = 0
+        for i in range(lo, n):
+            if math.isfinite(R[i, a]):
+                valid[nv], vt[nv] = i, T[i]
+                nv += 1
+        if nv == 0 or T[newest] - T[valid[nv - 1]] > max_gap:
+            rows[:k, a:b] = math.nan
+            continue
+        gm = _nodes(vt, 0, nv - 1, idx)
+        gt = np.empty(gm)
+        gy = np.empty((gm, b - a))
+        for i in range(gm):
+            gt[i] = vt[idx[i]]
+            gy[i] = R[valid[idx[i]], a:b]
+        if gm == 1:
+            for i in range(k):
+                rows[i, a:b] = gy[0]
+            continue
+        for i in range(k):
+            xs[i] = grid_t[i] if grid_t[i] < gt[0] else gt[0]
+        rows[:k, a:b] = _newton_rows(gt, gy, xs)
+
+
+@compiled
+def _fuse_altitude(S, P, row, step, vel_ok):
+    u_gps = row[2]
+    if math.isfinite(row[9]) and math.isfinite(S[_S_ZB_PREV]):
+        gain = 1.0 - math.exp(-step / P[_P_BARO_TAU])
+        pred = S[_S_U] + (_baro(row[9]) - S[_S_ZB_PREV])  # complementary_altitude
+        return pred + gain * (u_gps - pred)
+    vu = row[5] if vel_ok else S[_S_AB_VEL + 2]
+    m_min = 1.0 - math.exp(-step / _at_least(P[_P_SMOOTH_TAU], 1e-3))
+    pred = S[_S_U] + vu * step
+    m = _coefficient(abs(u_gps - pred), 3.0, m_min)
+    return pred + m * (u_gps - pred)
+
+
+@compiled
+def _smooth_row(S, I, WS, P, g, row, step, repaired):
+    """Formula (1) on positions (about the velocity prediction), the fused altitude,
+    light adaptive smoothing of the attitude; other channels as interpolated. ``row``
+    holds the raw channels on entry (``_RAW_WIDTH``) and the track row on return."""
+    e, n, u = row[0], row[1], row[2]
+    ve, vn, vu = row[3], row[4], row[5]
+    press = row[9]
+    vel_ok = (S[_S_VEL_TRUSTED] != 0.0 and math.isfinite(ve) and math.isfinite(vn)
+              and math.isfinite(vu))
+    if S[_S_HAS_ROW] == 0.0:
+        S[_S_Y], S[_S_Y + 1], S[_S_U] = e, n, u
+    else:
+        if I[_I_WIN] >= SIGMA_MIN_COUNT:  # the position window's RMS
+            cnt = I[_I_WIN]
+            r0 = math.sqrt(_at_least(WS[_W_POS, 1, 0] / cnt, 0.0))
+            r1 = math.sqrt(_at_least(WS[_W_POS, 1, 1] / cnt, 0.0))
+            noise_h = (r0 + r1) * 0.5 / math.sqrt(2.0)
+        else:
+            noise_h = 1.0
+        noise_h = _at_least(noise_h, 0.2)  # residual of increments → per-sample σ
+        tau = P[_P_SMOOTH_TAU]
+        m_min = 1.0 - math.exp(-step / tau) if tau > 0 else 1.0
+        if vel_ok:
+            vpe, vpn = ve, vn
+        else:
+            vpe, vpn = S[_S_AB_VEL], S[_S_AB_VEL + 1]
+            m_min = _at_least(m_min, 0.35)
+        pe, pn = S[_S_Y] + vpe * step, S[_S_Y + 1] + vpn * step
+        de, dn = e - pe, n - pn
+        m = _coefficient(math.hypot(de, dn), P[_P_SMOOTH_THRESHOLD] * noise_h, m_min)
+        S[_S_Y], S[_S_Y + 1] = pe + m * de, pn + m * dn
+        S[_S_U] = _fuse_altitude(S, P, row, step, vel_ok)
+    if math.isfinite(press):
+        S[_S_ZB_PREV] = _baro(press)
+    raw = row[:_RAW_WIDTH].copy()
+    row[0], row[1], row[2], row[3] = g, S[_S_Y], S[_S_Y + 1], S[_S_U]
+    row[4], row[5], row[6] = ve, vn, vu
+    if _all_finite(raw, 6, 9):
+        if S[_S_HAS_ATT] != 0.0:
+            m_att = 1.0 - math.exp(-step / 0.15)
+            for i in range(3):
+                a, y = raw[6 + i], S[_S_ATT + i]
+                S[_S_ATT + i] = y + _coefficient(abs(a - y), 0.05, m_att) * (a - y)
+        else:
+            S[_S_ATT:_S_ATT + 3] = raw[6:9]
+        S[_S_HAS_ATT] = 1.0
+        row[7], row[8] = S[_S_ATT], S[_S_ATT + 1]
+        row[9] = (S[_S_ATT + 2] + math.pi) % _TWO_PI - math.pi
+    else:
+        row[7:10] = math.nan
+    row[10:17] = raw[9:16]
+    row[17] = 1.0 if repaired else 0.0
+    S[_S_HAS_ROW] = 1.0
+
+
+@compiled
+def _emit(S, I, T, R, WS, P, t, gap_repaired, out):
+    """Grid rows up to ``t`` into ``out``; their number."""
+    step = S[_S_GRID_STEP]
+    tol = 0.05 * step
+    if S[_S_GRID_NEXT] > t + tol:
+        return 0
+    k = int(math.floor((t + tol - S[_S_GRID_NEXT]) / step)) + 1
+    if k > out.shape[0]:
+        raise ValueError("preprocess: more grid rows than the gap allows")
+    grid_t = np.empty(k)
+    for i in range(k):
+        grid_t[i] = S[_S_GRID_NEXT] + step * i
+    S[_S_GRID_NEXT] = grid_t[k - 1] + step
+    _interpolate(T, R, I[_I_N], grid_t, k, P[_P_MAX_GAP], out)
+    bridged = 0
+    for i in range(k):
+        # Only rows strictly inside the interval that was bridged are repaired.
+        repaired = gap_repaired and grid_t[i] < t - tol
+        bridged += 1 if grid_t[i] < t - tol else 0
+        _smooth_row(S, I, WS, P, grid_t[i], out[i], step, repaired)
+    I[_C_ROWS] += k
+    if gap_repaired:
+        I[_C_REPAIRED] += bridged
+    return k
+
+
+@compiled
+def _advance(S, I, T, R, WV, WS, P, sample, t, n_intervals, nominal, measured_step, out, resid):
+    """One sample (raw channels ``sample``, time ``t``) through the gates into the grid:
+    the number of rows written to ``out``, or −1 for a position outside its 3σ interval
+    (its residual in ``resid``). A restart sets ``I[_I_RESET]``."""
+    raw = sample.copy()
+    n = I[_I_N]
+    if n > 0 and math.isfinite(raw[8]) and math.isfinite(R[n - 1, 8]):
+        prev = R[n - 1, 8]
+        raw[8] = prev + ((raw[8] - prev + math.pi) % _TWO_PI - math.pi)  # yaw unwrapped
+    if n > 0 and t - T[n - 1] > P[_P_MAX_GAP]:
+        _restart(S, I, WS, _C_GAPS)
+        raw[:] = sample
+    elif n > 0:
+        ok = _gate_position(S, I, T, R, WS, P, raw, t, resid)
+        _advance_shadow(S, raw, t)
+        if not ok:
+            if _shadow_fits(S, P, raw):
+                # The last re-acquisition had locked onto a long glitch: the position
+                # is back on the track dead-reckoned from before it.
+                S[_S_SHADOW] = 0.0
+                _restart(S, I, WS, _C_REACQUIRED)
+                raw[:] = sample
+            elif t - S[_S_LAST_ACCEPT] > P[_P_REACQUIRE]:
+                _shadow_from_baseline(S, T, R, n, t)
+                _restart(S, I, WS, _C_REACQUIRED)
+                raw[:] = sample
+            else:
+                S[_S_REJECTED] = 1.0
+                I[_C_GPS_JUMP] += 1
+                return -1
+        else:
+            _win_append(I, WV, WS, _W_POS, resid, 3)
+            _gate_channels(S, I, T, R, WV, WS, P, raw, t)
+    # A lasting change of link rate: the median interval is more than 30 % away from the
+    # grid step and rounds to another step (jitter around 3 Hz does not flap).
+    step = S[_S_GRID_STEP]
+    if (n_intervals >= 5 and not math.isnan(S[_S_GRID_NEXT]) and I[_I_N] > 0
+            and abs(nominal - step) > 0.3 * step and abs(measured_step - step) > 1e-9):
+        S[_S_GRID_STEP] = measured_step
+        _restart(S, I, WS, _C_RATE)
+        raw[:] = sample
+
+    n = I[_I_N]
+    dt_prev = t - T[n - 1] if n > 0 else 0.0
+    gap_repaired = S[_S_REJECTED] != 0.0 or (n > 0 and dt_prev > 1.5 * _at_least(nominal, 1e-9))
+    T[n], R[n] = t, raw
+    n += 1
+    if n > KEEP_SAMPLES:
+        for i in range(n - TRIM_SAMPLES):
+            T[i] = T[i + TRIM_SAMPLES]
+            R[i] = R[i + TRIM_SAMPLES]
+        n -= TRIM_SAMPLES
+    I[_I_N] = n
+    S[_S_LAST_ACCEPT] = t
+    S[_S_REJECTED] = 0.0
+    I[_C_ACCEPTED] += 1
+    _update_tracker(S, raw, dt_prev, n)
+
+    if math.isnan(S[_S_GRID_NEXT]):
+        if n_intervals < 3 and I[_C_RESTARTS] == 0:
+            return 0  # the link's rate is not known yet
+        if n_intervals >= 3 and abs(measured_step - S[_S_GRID_STEP]) > 1e-9:
+            S[_S_GRID_STEP] = measured_step
+        S[_S_GRID_NEXT] = T[0]
+    return _emit(S, I, T, R, WS, P, t, gap_repaired, out)
+
+
 class StreamingPreprocessor:
     """Reject (3σ), repair (Newton), smooth (formula (1)) one vehicle's samples onto a grid.
 
@@ -346,6 +828,9 @@ class StreamingPreprocessor:
     ``smooth_tau_s`` time constant of the steady position smoothing; ``smooth_threshold_sigma``
     deviation (in noise σ) beyond which ``m`` rises; ``baro_tau_s`` time constant pulling the
     fused altitude to GPS; ``vehicle_clock`` use the vehicle's boot clock for sample times.
+
+    The link's rate and the sample clock are kept here; everything else is the state
+    arrays of the compiled ``_advance`` above.
     """
 
     def __init__(self, grid_step_s: float = 0.1, max_gap_s: float = 3.0, sigma_k: float = 3.0,
@@ -361,56 +846,43 @@ class StreamingPreprocessor:
                               "smooth_tau_s >= 0")
         self.base_step_s = float(grid_step_s)
         self.max_gap_s = float(max_gap_s)
-        self.sigma_k = float(sigma_k)
-        self.position_floor_m = float(position_floor_m)
-        self.altitude_floor_m = float(altitude_floor_m)
-        self.accel_slack_m_s2 = float(accel_slack_m_s2)
-        self.reacquire_s = float(reacquire_s)
-        self.smooth_tau_s = float(smooth_tau_s)
-        self.smooth_threshold_sigma = float(smooth_threshold_sigma)
-        self.baro_tau_s = float(baro_tau_s)
         self.vehicle_clock = bool(vehicle_clock)
-        self.counts: dict[str, int] = {}
-        self.grid_step_s = self.base_step_s
+        self._p = np.array([grid_step_s, max_gap_s, sigma_k, position_floor_m, altitude_floor_m,
+                            accel_slack_m_s2, reacquire_s, smooth_tau_s, smooth_threshold_sigma,
+                            baro_tau_s], dtype=float)
+        self._s = np.zeros(_NS)
+        self._s[_S_GRID_STEP] = self.base_step_s
+        self._i = np.zeros(_NI, dtype=np.int64)
+        self._t = np.zeros(KEEP_SAMPLES + 1)
+        self._r = np.zeros((KEEP_SAMPLES + 1, _RAW_WIDTH))
+        self._wv = np.zeros((3, SIGMA_WINDOW, 3))
+        self._ws = np.zeros((3, 2, 3))
+        # A grid row per base step of the longest gap repaired, and some.
+        self._out = np.empty((int(math.ceil(self.max_gap_s / self.base_step_s)) + 4, len(COLUMNS)))
+        self._resid = np.zeros(3)
+        _reset_segment(self._s, self._i, self._ws)
         self._intervals: deque[float] = deque(maxlen=RATE_WINDOW)
         self._last_rx_t = -math.inf
         self._clock_offset = math.nan
         self._last_boot = math.nan
         self._frame: LocalFrame | None = None
-        self._shadow: list | None = None   # baseline abandoned by the last re-acquisition
         self._scale = (1.0, 1.0)
         self._nominal = math.nan
-        self._restart_state()
 
-    # -- bookkeeping ---------------------------------------------------------------------
-    def _count(self, key: str, n: int = 1) -> None:
-        self.counts[key] = self.counts.get(key, 0) + n
+    @property
+    def counts(self) -> dict[str, int]:
+        """What was done and refused so far, by reason (only reasons that occurred)."""
+        return {k: int(c) for k, c in zip(COUNT_KEYS, self._i[:len(COUNT_KEYS)].tolist()) if c}
 
-    def _restart_state(self) -> None:
-        self._times: list[float] = []
-        self._raw: list[np.ndarray] = []
-        self._grid_next = math.nan
-        self._last_accept_t = -math.inf
-        self._rejected_since_accept = False
-        self._pos_window = _Window(3)
-        self._press_window = _Window(1)
-        self._press_rejected: tuple[float, float, float] | None = None
-        self._att_window = _Window(3)
-        self._vel_trusted = True     # until the positions disagree with the velocity
-        self._vel_mismatch = math.nan
-        self._ab_pos = None          # position-only α-β tracker (trust check, fallback)
-        self._ab_vel = [0.0, 0.0, 0.0]
-        self._y = None               # smoothed e, n
-        self._u = math.nan           # fused altitude
-        self._zb_prev = math.nan
-        self._att_y = None
-        self._last_row = None
+    @property
+    def grid_step_s(self) -> float:
+        return float(self._s[_S_GRID_STEP])
 
-    def _restart(self, track: Track, reason: str) -> None:
-        self._count(reason)
-        self._count("restarts")
+    def _restart(self, track: Track, reason: int) -> None:
+        self._i[reason] += 1
+        self._i[_C_RESTARTS] += 1
+        _reset_segment(self._s, self._i, self._ws)  # compiled by __init__ for these types
         track.reset()
-        self._restart_state()
 
     # -- time ----------------------------------------------------------------------------
     def _sample_time(self, sample: TelemetrySample, track: Track) -> float:
@@ -423,8 +895,8 @@ class StreamingPreprocessor:
         if (not math.isfinite(self._clock_offset) or boot < self._last_boot
                 or abs(t_rx - (boot + self._clock_offset)) > 2.0):
             # First sample, a reboot (the boot clock jumped back) or a clock jump.
-            if math.isfinite(self._clock_offset) and self._times:
-                self._restart(track, "clock_resync")
+            if math.isfinite(self._clock_offset) and self._i[_I_N]:
+                self._restart(track, _C_CLOCK)
             self._clock_offset = t_rx - boot
         else:
             # Running minimum of arrival − vehicle time, allowed to creep up 1 ms/s so a
@@ -439,7 +911,7 @@ class StreamingPreprocessor:
             dt = t - self._last_rx_t
             if 0 < dt <= self.max_gap_s:
                 self._intervals.append(dt)
-                if len(self._intervals) < RATE_WINDOW or self.counts.get("accepted", 0) % 5 == 0:
+                if len(self._intervals) < RATE_WINDOW or self._i[_C_ACCEPTED] % 5 == 0:
                     self._nominal = _median(self._intervals)
         self._last_rx_t = t
 
@@ -448,16 +920,6 @@ class StreamingPreprocessor:
         if math.isnan(nominal):
             return math.nan
         return self.base_step_s * max(1, round(nominal / self.base_step_s))
-
-    def _rate_changed(self) -> bool:
-        """A lasting change of link rate: the median interval is more than 30 % away from
-        the grid step and rounds to another step (jitter around 3 Hz does not flap)."""
-        if len(self._intervals) < 5 or math.isnan(self._grid_next):
-            return False
-        nominal = self.nominal_interval_s
-        step = self._measured_step()
-        return abs(nominal - self.grid_step_s) > 0.3 * self.grid_step_s and \
-            abs(step - self.grid_step_s) > 1e-9
 
     @property
     def nominal_interval_s(self) -> float:
@@ -473,169 +935,6 @@ class StreamingPreprocessor:
         dlon = (lon - frame.lon0_deg + 180.0) % 360.0 - 180.0
         return dlon * self._scale[0], (lat - frame.lat0_deg) * self._scale[1], alt - frame.alt0_m
 
-    def _raw_vector(self, s: TelemetrySample, frame: LocalFrame) -> np.ndarray:
-        e, n, u = self._enu(frame, s.lat_deg, s.lon_deg, s.alt_m)
-        yaw = s.yaw_rad
-        if self._raw and math.isfinite(yaw):
-            prev = float(self._raw[-1][8])
-            if math.isfinite(prev):
-                yaw = prev + ((yaw - prev + math.pi) % (2.0 * math.pi) - math.pi)  # wrap_pi
-        return np.array([
-            float(e), float(n), float(u),
-            s.ve_m_s, s.vn_m_s, -s.vd_m_s,
-            s.roll_rad, s.pitch_rad, yaw,
-            s.press_hpa,
-            s.gyro_x_rad_s, s.gyro_y_rad_s, s.gyro_z_rad_s,
-            s.acc_x_m_s2, s.acc_y_m_s2, s.acc_z_m_s2,
-        ], dtype=float)
-
-    # -- 3σ gates -----------------------------------------------------------------------
-    def _velocity_for(self, raw: np.ndarray) -> list[float] | None:
-        """Trapezoid velocity between the last accepted sample and ``raw`` (trusted only)."""
-        if not self._vel_trusted:
-            return None
-        v0, v1 = self._raw[-1][3:6].tolist(), raw[3:6].tolist()
-        if not (_finite(v0) and _finite(v1)):
-            return None
-        return [0.5 * (a + b) for a, b in zip(v0, v1)]
-
-    def _position_residual(self, raw: np.ndarray, t: float, velocity) -> list[float]:
-        dt = t - self._times[-1]
-        v = self._ab_vel if velocity is None else velocity
-        return [p - (p0 + vi * dt)
-                for p, p0, vi in zip(raw[0:3].tolist(), self._raw[-1][0:3].tolist(), v)]
-
-    def _gate_position(self, raw: np.ndarray, t: float) -> tuple[bool, list[float]]:
-        dt = t - self._times[-1]
-        floor = (self.position_floor_m, self.position_floor_m, self.altitude_floor_m)
-        low, high = self._pos_window.bounds(self.sigma_k, floor)
-        v_rep = self._velocity_for(raw)
-        # A trapezoid of reported velocities is exact for constant acceleration, so only a
-        # little slack is needed with them; the α-β fallback lags a manoeuvre.
-        accel = 0.5 if v_rep is not None else self.accel_slack_m_s2
-        slack = accel * dt * dt
-        resid = self._position_residual(raw, t, v_rep)
-        ok = _inside(resid, low, high, slack)
-        if not ok and len(self._times) < 10:
-            # Warm-up: whether the reported velocity can be trusted is not known yet.
-            if len(self._times) < 3:
-                return True, [r * 0.0 for r in resid]
-            alt = self._position_residual(raw, t, None)
-            slack = self.accel_slack_m_s2 * dt * dt
-            if _inside(alt, low, high, slack):
-                return True, alt
-        return ok, resid
-
-    def _gate_channels(self, raw: np.ndarray, t: float) -> None:
-        """Blank a pressure or attitude value outside its 3σ interval (then repaired)."""
-        j = self._last_valid(_GROUPS["press"])
-        if math.isfinite(raw[9]) and j is not None:
-            prev, dt = self._raw[j], t - self._times[j]
-            dz = _baro_altitude(float(raw[9])) - _baro_altitude(float(prev[9]))
-            vu = float(raw[5]) if math.isfinite(raw[5]) and self._vel_trusted else self._ab_vel[2]
-            r = dz - vu * dt
-            low, high = self._press_window.bounds(self.sigma_k, (2.0,))
-            slack = self.accel_slack_m_s2 * dt * dt
-            if r < low[0] - slack or r > high[0] + slack:
-                if self._press_consistent(raw, t, low, high):
-                    # Two outliers in a row that agree with each other: the reference was
-                    # the odd one (e.g. a pressure held over from before a dropout).
-                    self._press_rejected = None
-                else:
-                    self._press_rejected = (t, float(raw[9]), float(vu))
-                    raw[9] = math.nan
-                    self._count("pressure_outlier")
-            else:
-                self._press_rejected = None
-                self._press_window.append((r,))
-        j = self._last_valid(_GROUPS["att"])
-        att = raw[6:9].tolist()
-        if j is not None and _finite(att):
-            prev, dt = self._raw[j][6:9].tolist(), t - self._times[j]
-            two_pi = 2.0 * math.pi
-            r = [(a - b + math.pi) % two_pi - math.pi for a, b in zip(att, prev)]  # wrap_pi
-            f = 0.3 + 1.5 * dt
-            low, high = self._att_window.bounds(self.sigma_k, (f, f, f))
-            if not _inside(r, low, high, 0.0):
-                raw[6:9] = math.nan
-                self._count("attitude_outlier")
-            else:
-                self._att_window.append(r)
-
-    # -- re-acquisition shadow -------------------------------------------------------------
-    def _shadow_from_baseline(self, t: float):
-        """The abandoned baseline dead-reckoned to ``t``: (t, position, velocity)."""
-        v = self._raw[-1][3:6] if (self._vel_trusted and np.all(np.isfinite(self._raw[-1][3:6]))) \
-            else self._ab_vel
-        v = np.asarray(v, dtype=float)
-        return [t, self._raw[-1][0:3] + v * (t - self._times[-1]), v.copy(), t]
-
-    def _advance_shadow(self, raw: np.ndarray, t: float) -> None:
-        if self._shadow is None:
-            return
-        t0, pos, v, since = self._shadow
-        if t - since > SHADOW_KEEP_S:
-            self._shadow = None
-            return
-        v1 = raw[3:6] if (self._vel_trusted and np.all(np.isfinite(raw[3:6]))) else v
-        self._shadow = [t, pos + 0.5 * (v + v1) * (t - t0), np.asarray(v1, float).copy(), since]
-
-    def _shadow_fits(self, raw: np.ndarray) -> bool:
-        if self._shadow is None:
-            return False
-        d = raw[0:3] - self._shadow[1]
-        return bool(abs(d[0]) < self.position_floor_m and abs(d[1]) < self.position_floor_m
-                    and abs(d[2]) < self.altitude_floor_m)
-
-    def _press_consistent(self, raw: np.ndarray, t: float, low, high) -> bool:
-        if self._press_rejected is None:
-            return False
-        t0, p0, vu0 = self._press_rejected
-        dt = t - t0
-        r = _baro_altitude(float(raw[9])) - _baro_altitude(p0) - vu0 * dt
-        return bool(low[0] - self.accel_slack_m_s2 * dt * dt <= r <= high[0] + self.accel_slack_m_s2 * dt * dt)
-
-    def _last_valid(self, group: tuple[int, int]) -> int | None:
-        """Index of the newest of the last 8 accepted samples whose ``group`` is finite."""
-        a, b = group
-        for j in range(len(self._raw) - 1, max(-1, len(self._raw) - 9), -1):
-            if _finite(self._raw[j][a:b].tolist()):
-                return j
-        return None
-
-    # -- velocity trust / α-β tracker ------------------------------------------------------
-    def _update_tracker(self, raw: np.ndarray, dt: float) -> None:
-        vals = raw[0:6].tolist()
-        pos = vals[0:3]
-        if self._ab_pos is None:
-            self._ab_pos = pos
-            return
-        alpha, beta = 0.5, 0.15
-        gain = beta / max(dt, 1e-3)
-        ab_pos, ab_vel = [], []
-        for p, p0, v0 in zip(pos, self._ab_pos, self._ab_vel):
-            pred = p0 + v0 * dt
-            innov = p - pred
-            ab_pos.append(pred + alpha * innov)
-            ab_vel.append(v0 + gain * innov)
-        self._ab_pos, self._ab_vel = ab_pos, ab_vel
-        vrep = vals[3:6]
-        if _finite(vrep):
-            de, dn = vrep[0] - ab_vel[0], vrep[1] - ab_vel[1]
-            mismatch = math.sqrt(de * de + dn * dn)
-            speed = math.sqrt(ab_vel[0] * ab_vel[0] + ab_vel[1] * ab_vel[1])
-            tol = 3.0 + 0.3 * speed
-            g = 1.0 - math.exp(-dt / 2.0)
-            self._vel_mismatch = mismatch if not math.isfinite(self._vel_mismatch) else (
-                self._vel_mismatch + g * (mismatch - self._vel_mismatch))
-            if len(self._times) >= 10:
-                self._vel_trusted = self._vel_mismatch < tol
-            else:
-                self._vel_trusted = True
-        else:
-            self._vel_trusted = False
-            self._vel_mismatch = math.nan
-
     # -- update ---------------------------------------------------------------------------
     def update(self, sample: TelemetrySample, frame: LocalFrame, track: Track) -> int:
         """Clean one sample into ``track``; return the number of grid rows appended.
@@ -644,182 +943,30 @@ class StreamingPreprocessor:
         ``TelemetryRejected("gps_jump")`` for a position outside its 3σ interval.
         """
         t = self._sample_time(sample, track)
-        if self._times and t <= self._times[-1] + 1e-6:
-            self._count("out_of_order")
-            raise TelemetryRejected("out_of_order", f"t={t:.3f} after {self._times[-1]:.3f}")
+        n = int(self._i[_I_N])
+        if n and t <= self._t[n - 1] + 1e-6:
+            self._i[_C_OUT_OF_ORDER] += 1
+            raise TelemetryRejected("out_of_order", f"t={t:.3f} after {self._t[n - 1]:.3f}")
         self._update_rate(t)
-        raw = self._raw_vector(sample, frame)
-
-        if self._times and t - self._times[-1] > self.max_gap_s:
-            self._restart(track, "gaps")
-            raw = self._raw_vector(sample, frame)
-        elif self._times:
-            ok, resid = self._gate_position(raw, t)
-            self._advance_shadow(raw, t)
-            if not ok:
-                if self._shadow_fits(raw):
-                    # The last re-acquisition had locked onto a long glitch: the position
-                    # is back on the track dead-reckoned from before it.
-                    self._shadow = None
-                    self._restart(track, "reacquired")
-                    raw = self._raw_vector(sample, frame)
-                elif t - self._last_accept_t > self.reacquire_s:
-                    self._shadow = self._shadow_from_baseline(t)
-                    self._restart(track, "reacquired")
-                    raw = self._raw_vector(sample, frame)
-                else:
-                    self._rejected_since_accept = True
-                    self._count("gps_jump")
-                    raise TelemetryRejected(
-                        "gps_jump", f"position residual {np.round(resid, 1).tolist()} m")
-            else:
-                self._pos_window.append(resid)
-                self._gate_channels(raw, t)
-
-        if self._rate_changed() and self._times:
-            self.grid_step_s = self._measured_step()
-            self._restart(track, "rate_changes")
-            raw = self._raw_vector(sample, frame)
-
-        dt_prev = t - self._times[-1] if self._times else 0.0
-        gap_repaired = self._rejected_since_accept or (
-            bool(self._times) and dt_prev > 1.5 * max(self.nominal_interval_s, 1e-9))
-        self._times.append(t)
-        self._raw.append(raw)
-        if len(self._times) > 120:  # ≥ 2·max_gap at 10 Hz plus room for node selection
-            del self._times[:40], self._raw[:40]
-        self._last_accept_t = t
-        self._rejected_since_accept = False
-        self._count("accepted")
-        self._update_tracker(raw, dt_prev)
-
-        if math.isnan(self._grid_next):
-            if len(self._intervals) < 3 and not self.counts.get("restarts"):
-                return 0  # the link's rate is not known yet
-            if len(self._intervals) >= 3 and abs(self._measured_step() - self.grid_step_s) > 1e-9:
-                self.grid_step_s = self._measured_step()
-            self._grid_next = self._times[0]
-        return self._emit(t, track, gap_repaired)
-
-    # -- grid -----------------------------------------------------------------------------
-    def _interpolate(self, grid_t: list[float]) -> list[list[float]]:
-        """Raw channels at ``grid_t`` by Newton cubics (§II-B.2) through accepted samples.
-
-        Fast path: one table over all channels on the common nodes. A group with a blank
-        value among those nodes (a channel outlier, a message not sent) gets its own nodes
-        among its valid samples; a group silent for longer than ``max_gap_s`` stays NaN.
-        """
-        times, raws = self._times, self._raw
-        newest = len(times) - 1
-        if len(grid_t) == 1 and abs(grid_t[0] - times[newest]) < 1e-4:
-            return [raws[newest].tolist()]
-        lo = max(0, newest - NODE_HISTORY)
-        idx = [lo + i for i in choose_nodes(times[lo:], newest - lo, 4)]
-        yn = np.array([raws[i] for i in idx])
-        if len(idx) == 1:
-            out = [yn[0].tolist() for _ in grid_t]
-        else:
-            t0 = times[idx[0]]
-            out = _newton_rows(np.array([times[i] for i in idx]), yn,
-                               np.array([g if g < t0 else t0 for g in grid_t])).tolist()
-        if np.isfinite(yn).all():
-            return out  # no blank value among the nodes (the usual case)
-        for a, b in _GROUPS.values():
-            n_finite = sum(1 for y in yn if math.isfinite(y[a]))
-            if n_finite == len(yn) or n_finite == 0:
-                continue  # all valid, or absent from every node (stays NaN)
-            for row, part in zip(out, self._interpolate_group(a, b, np.asarray(grid_t), lo).tolist()):
-                row[a:b] = part
-        return out
-
-    def _interpolate_group(self, a: int, b: int, grid_t: np.ndarray, lo: int) -> np.ndarray:
-        times = self._times
-        valid = [i for i in range(lo, len(times)) if math.isfinite(self._raw[i][a])]
-        if not valid or times[-1] - times[valid[-1]] > self.max_gap_s:
-            return np.full((len(grid_t), b - a), np.nan)
-        vt = [times[i] for i in valid]
-        idx = [valid[i] for i in choose_nodes(vt, len(valid) - 1, 4)]
-        tn = np.array([times[i] for i in idx])
-        yn = np.array([self._raw[i][a:b] for i in idx])
-        if len(idx) == 1:
-            return np.repeat(yn[:1], len(grid_t), axis=0)
-        # Beyond the group's newest valid sample the value is held, never extrapolated.
-        return newton_eval(tn, newton_divided_differences(tn, yn), np.minimum(grid_t, tn[0]))
-
-    def _emit(self, t: float, track: Track, gap_repaired: bool) -> int:
-        step = self.grid_step_s
-        tol = 0.05 * step
-        if self._grid_next > t + tol:
-            return 0
-        k = int(math.floor((t + tol - self._grid_next) / step)) + 1
-        g0 = self._grid_next
-        grid_t = [g0 + step * i for i in range(k)]
-        self._grid_next = grid_t[-1] + step
-        raw_rows = self._interpolate(grid_t)
-        for g, raw in zip(grid_t, raw_rows):
-            # Only rows strictly inside the interval that was bridged are repaired.
-            repaired = gap_repaired and g < t - tol
-            track.append(self._smooth_row(g, raw, step, repaired))
-        self._count("rows", k)
-        if gap_repaired:
-            self._count("repaired", sum(1 for g in grid_t if g < t - tol))
+        s = sample
+        e, n_, u = self._enu(frame, s.lat_deg, s.lon_deg, s.alt_m)
+        raw = np.array([
+            e, n_, u, s.ve_m_s, s.vn_m_s, -s.vd_m_s, s.roll_rad, s.pitch_rad, s.yaw_rad,
+            s.press_hpa, s.gyro_x_rad_s, s.gyro_y_rad_s, s.gyro_z_rad_s,
+            s.acc_x_m_s2, s.acc_y_m_s2, s.acc_z_m_s2,
+        ], dtype=float)
+        k = _advance(self._s, self._i, self._t, self._r, self._wv, self._ws, self._p, raw, t,
+                     len(self._intervals), self._nominal, self._measured_step(), self._out,
+                     self._resid)
+        if self._i[_I_RESET]:
+            self._i[_I_RESET] = 0
+            track.reset()
+        if k < 0:
+            raise TelemetryRejected(
+                "gps_jump", f"position residual {np.round(self._resid, 1).tolist()} m")
+        for row in self._out[:k]:
+            track.append(row)
         return k
-
-    def _smooth_row(self, t: float, raw: list[float], step: float, repaired: bool) -> list[float]:
-        """Formula (1) on positions (about the velocity prediction), the fused altitude,
-        light adaptive smoothing of the attitude; other channels as interpolated. The row
-        (``COLUMNS``) is a list of floats; ``Track.append`` stores it."""
-        vals = raw
-        e, n = vals[0], vals[1]
-        ve, vn = vals[3], vals[4]
-        vel_ok = self._vel_trusted and math.isfinite(ve) and math.isfinite(vn) and math.isfinite(vals[5])
-        if self._last_row is None:
-            self._y = [e, n]
-            self._u = vals[2]
-        else:
-            rms = self._pos_window.rms()
-            noise_h = float(rms[0] + rms[1]) * 0.5 / math.sqrt(2.0) if math.isfinite(rms[0]) else 1.0
-            noise_h = max(noise_h, 0.2)  # residual of increments → per-sample σ
-            m_min = 1.0 - math.exp(-step / self.smooth_tau_s) if self.smooth_tau_s > 0 else 1.0
-            if vel_ok:
-                vpe, vpn = ve, vn
-            else:
-                vpe, vpn = float(self._ab_vel[0]), float(self._ab_vel[1])
-                m_min = max(m_min, 0.35)
-            pe, pn = self._y[0] + vpe * step, self._y[1] + vpn * step
-            de, dn = e - pe, n - pn
-            m = _coefficient(math.hypot(de, dn), self.smooth_threshold_sigma * noise_h, m_min)
-            self._y = [pe + m * de, pn + m * dn]
-            self._u = self._fuse_altitude(vals, step, vel_ok)
-        if math.isfinite(vals[9]):
-            self._zb_prev = _baro_altitude(vals[9])
-        row = [t, self._y[0], self._y[1], self._u, vals[3], vals[4], vals[5]]
-        att = vals[6:9]
-        if all(math.isfinite(a) for a in att):
-            if self._att_y is not None:
-                m_att = 1.0 - math.exp(-step / 0.15)
-                att = [y + _coefficient(abs(a - y), 0.05, m_att) * (a - y)
-                       for a, y in zip(att, self._att_y)]
-            self._att_y = att
-            row += (att[0], att[1], (att[2] + math.pi) % (2.0 * math.pi) - math.pi)
-        else:
-            row += (math.nan, math.nan, math.nan)
-        row += vals[9:16]
-        row.append(1.0 if repaired else 0.0)
-        self._last_row = row
-        return row
-
-    def _fuse_altitude(self, vals: list[float], step: float, vel_ok: bool) -> float:
-        u_gps = vals[2]
-        if math.isfinite(vals[9]) and math.isfinite(self._zb_prev):
-            gain = 1.0 - math.exp(-step / self.baro_tau_s)
-            return complementary_altitude(self._u, _baro_altitude(vals[9]) - self._zb_prev,
-                                          u_gps, gain)
-        vu = vals[5] if vel_ok else float(self._ab_vel[2])
-        m_min = 1.0 - math.exp(-step / max(self.smooth_tau_s, 1e-3))
-        pred = self._u + vu * step
-        m = _coefficient(abs(u_gps - pred), 3.0, m_min)
-        return pred + m * (u_gps - pred)
 
 
 def _median(values) -> float:
@@ -828,15 +975,3 @@ def _median(values) -> float:
     n = len(v)
     mid = n // 2
     return float(v[mid]) if n % 2 else (v[mid - 1] + v[mid]) / 2
-
-
-def _coefficient(d: float, threshold: float, m_min: float, m_max: float = 1.0) -> float:
-    """Scalar ``adaptive_coefficient`` (the per-row hot path)."""
-    if d <= threshold:
-        return m_min
-    return m_min + (m_max - m_min) * (1.0 - threshold / d)
-
-
-def _baro_altitude(press_hpa: float) -> float:
-    """Scalar ``pressure_altitude_m`` (formula (2))."""
-    return 4.43e4 * (1.0 - (press_hpa / 1013.25) ** (1.0 / 5.256))

@@ -43,6 +43,6 @@ def test_warm_up_leaves_nothing_to_compile_for_a_flight():
     assert run.returncode == 0, run.stderr[-2000:]
     out = json.loads(run.stdout.strip().splitlines()[-1])
     for kernel in ("plugins.kinematics._kinematics", "plugins.state_aware._orbit", "monitor.envelope._score_matured",
-                   "monitor.preprocess._newton_rows", "monitor.features._window_features", "plugins.dagsvm._rbf_decision"):
+                   "monitor.preprocess._advance", "monitor.features._window_features", "plugins.dagsvm._rbf_decision"):
         assert out["before"][kernel] >= 1, kernel
     assert out["after"] == out["before"]
