@@ -4,7 +4,8 @@ In: ``TelemetrySample`` (already range-checked by ``monitor.convert``), the vehi
 ``LocalFrame`` and its ``Track``. Out: cleaned rows appended to the track on a uniform
 time grid (columns ``monitor.track.COLUMNS``); ``TelemetryRejected`` for a refused sample.
 
-The three steps of §II-B, each a pure function below, chained by ``StreamingPreprocessor``:
+The three steps of §II-B, each a pure function below, chained by ``StreamingPreprocessor``
+(whose streaming versions of them are one compiled call per sample, ``_advance``):
 
 1. **Outlier rejection by the 3σ rule** (``sigma_bounds``, ``reject_3sigma``). The rule is
    applied to *kinematic residuals*, where a glitch shows and a manoeuvre does not: the
@@ -86,12 +87,8 @@ SHADOW_KEEP_S = 6.0
 #: Residuals needed before the window's σ is trusted (before: the floors alone).
 SIGMA_MIN_COUNT = 8
 
-# Raw channel layout of an accepted sample (before the grid).
-_E, _N, _U = 0, 1, 2
-_GROUPS = {  # name: (first, stop) in the raw vector
-    "pos": (0, 3), "vel": (3, 6), "att": (6, 9), "press": (9, 10),
-    "gyro": (10, 13), "acc": (13, 16),
-}
+#: Channels of an accepted sample before the grid: e, n, u, velocity (3), attitude (3),
+#: pressure, gyro (3), accelerometer (3); its groups are the spans of ``_interpolate``.
 _RAW_WIDTH = 16
 
 
@@ -230,17 +227,8 @@ def choose_nodes(times: list[float], newest: int, count: int = 4) -> list[int]:
     """
     if newest < 0:
         return []
-    nodes = [newest]
-    if newest == 0 or count == 1:
-        return nodes
-    nodes.append(newest - 1)
-    spacing = times[newest] - times[newest - 1]
-    j = newest - 2
-    while len(nodes) < count and j >= 0:
-        if times[nodes[-1]] - times[j] >= 0.999 * spacing:
-            nodes.append(j)
-        j -= 1
-    return nodes
+    idx = np.empty(count, dtype=np.int64)
+    return idx[:_nodes(np.asarray(times, dtype=float), 0, newest, count, idx)].tolist()
 
 
 # ---------------------------------------------------------------------------------------
@@ -428,21 +416,21 @@ def _last_valid(R, n, a, b):
 
 
 @compiled
-def _nodes(T, lo, newest, idx):
-    """``choose_nodes`` over ``T[lo:]``: absolute indices, newest first, into ``idx``."""
+def _nodes(T, lo, newest, count, idx):
+    """``choose_nodes`` over ``T[lo:]``: their number, absolute indices into ``idx``."""
     idx[0] = newest
-    if newest == lo:
+    if newest == lo or count == 1:
         return 1
     idx[1] = newest - 1
-    count = 2
+    m = 2
     spacing = T[newest] - T[newest - 1]
     j = newest - 2
-    while count < 4 and j >= lo:
-        if T[idx[count - 1]] - T[j] >= 0.999 * spacing:
-            idx[count] = j
-            count += 1
+    while m < count and j >= lo:
+        if T[idx[m - 1]] - T[j] >= 0.999 * spacing:
+            idx[m] = j
+            m += 1
         j -= 1
-    return count
+    return m
 
 
 @compiled
@@ -603,7 +591,7 @@ def _interpolate(T, R, n, grid_t, k, max_gap, rows):
         return
     lo = max(0, newest - NODE_HISTORY)
     idx = np.empty(4, np.int64)
-    m = _nodes(T, lo, newest, idx)
+    m = _nodes(T, lo, newest, 4, idx)
     yn = np.empty((m, _RAW_WIDTH))
     tn = np.empty(m)
     for i in range(m):
@@ -636,7 +624,7 @@ def _interpolate(T, R, n, grid_t, k, max_gap, rows):
         if nv == 0 or T[newest] - T[valid[nv - 1]] > max_gap:
             rows[:k, a:b] = math.nan
             continue
-        gm = _nodes(vt, 0, nv - 1, idx)
+        gm = _nodes(vt, 0, nv - 1, 4, idx)
         gt = np.empty(gm)
         gy = np.empty((gm, b - a))
         for i in range(gm):
