@@ -845,8 +845,10 @@ class StreamingPreprocessor:
         self._r = np.zeros((KEEP_SAMPLES + 1, _RAW_WIDTH))
         self._wv = np.zeros((3, SIGMA_WINDOW, 3))
         self._ws = np.zeros((3, 2, 3))
-        # A grid row per base step of the longest gap repaired, and some.
-        self._out = np.empty((int(math.ceil(self.max_gap_s / self.base_step_s)) + 4, len(COLUMNS)))
+        # Rows one sample can add: a grid row per base step over the longest gap repaired, or
+        # over the three intervals that may pass before the grid starts (a slow link's rate
+        # is measured first), and some.
+        self._out = np.empty((3 * int(math.ceil(self.max_gap_s / self.base_step_s)) + 4, len(COLUMNS)))
         self._resid = np.zeros(3)
         _reset_segment(self._s, self._i, self._ws)
         self._intervals: deque[float] = deque(maxlen=RATE_WINDOW)

@@ -360,3 +360,15 @@ def test_overlapping_glitches_that_outlast_reacquire_are_undone():
     assert all(t - T0 < 15.3 + 1e-6 for t, _ in rejected)  # nothing good refused after it
     horiz, _ = errors(track, truth)
     assert np.all(horiz[track.t - T0 > 16.0] < 4.0)
+
+
+def test_grid_starts_behind_a_slow_first_second():
+    """A link whose first intervals are 0.1, 0.1 and 2.9 s starts its grid at the first sample
+    only at the fourth: that sample fills the 3.1 s behind it with one row per grid step."""
+    samples, _ = flight(rate_hz=10.0, duration_s=10.0, noise_m=0.0)
+    picked = samples[:3] + samples[31:]
+    pre, track, rejected = run(picked)
+    t = track.data[:, 0]
+    assert not rejected and pre.grid_step_s == pytest.approx(0.1)
+    assert t[0] == pytest.approx(picked[0].t_s) and len(t) == len(samples)
+    assert np.allclose(np.diff(t), 0.1)
