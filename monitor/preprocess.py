@@ -727,9 +727,9 @@ def _emit(S, I, T, R, WS, P, t, gap_repaired, out):
     bridged = 0
     for i in range(k):
         # Only rows strictly inside the interval that was bridged are repaired.
-        repaired = gap_repaired and grid_t[i] < t - tol
-        bridged += 1 if grid_t[i] < t - tol else 0
-        _smooth_row(S, I, WS, P, grid_t[i], out[i], step, repaired)
+        inside = grid_t[i] < t - tol
+        bridged += inside
+        _smooth_row(S, I, WS, P, grid_t[i], out[i], step, gap_repaired and inside)
     I[_C_ROWS] += k
     if gap_repaired:
         I[_C_REPAIRED] += bridged
@@ -933,15 +933,15 @@ class StreamingPreprocessor:
         ``TelemetryRejected("gps_jump")`` for a position outside its 3σ interval.
         """
         t = self._sample_time(sample, track)
-        n = int(self._i[_I_N])
-        if n and t <= self._t[n - 1] + 1e-6:
+        held = int(self._i[_I_N])
+        if held and t <= self._t[held - 1] + 1e-6:
             self._i[_C_OUT_OF_ORDER] += 1
-            raise TelemetryRejected("out_of_order", f"t={t:.3f} after {self._t[n - 1]:.3f}")
+            raise TelemetryRejected("out_of_order", f"t={t:.3f} after {self._t[held - 1]:.3f}")
         self._update_rate(t)
         s = sample
-        e, n_, u = self._enu(frame, s.lat_deg, s.lon_deg, s.alt_m)
+        e, n, u = self._enu(frame, s.lat_deg, s.lon_deg, s.alt_m)
         raw = np.array([
-            e, n_, u, s.ve_m_s, s.vn_m_s, -s.vd_m_s, s.roll_rad, s.pitch_rad, s.yaw_rad,
+            e, n, u, s.ve_m_s, s.vn_m_s, -s.vd_m_s, s.roll_rad, s.pitch_rad, s.yaw_rad,
             s.press_hpa, s.gyro_x_rad_s, s.gyro_y_rad_s, s.gyro_z_rad_s,
             s.acc_x_m_s2, s.acc_y_m_s2, s.acc_z_m_s2,
         ], dtype=float)
