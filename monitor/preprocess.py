@@ -262,9 +262,9 @@ _S_SHADOW = 26                                   # has, t, position (3), velocit
 _S_GRID_STEP = 35
 _NS = 36
 
-# Options ``_P``.
-(_P_BASE_STEP, _P_MAX_GAP, _P_SIGMA_K, _P_POS_FLOOR, _P_ALT_FLOOR, _P_ACCEL_SLACK,
- _P_REACQUIRE, _P_SMOOTH_TAU, _P_SMOOTH_THRESHOLD, _P_BARO_TAU) = range(10)
+# Options ``_P`` (the grid step is state: ``_S_GRID_STEP``).
+(_P_MAX_GAP, _P_SIGMA_K, _P_POS_FLOOR, _P_ALT_FLOOR, _P_ACCEL_SLACK,
+ _P_REACQUIRE, _P_SMOOTH_TAU, _P_SMOOTH_THRESHOLD, _P_BARO_TAU) = range(9)
 
 #: Accepted samples kept (trimmed by TRIM_SAMPLES beyond KEEP_SAMPLES: ≥ 2·max_gap at 10 Hz
 #: plus room for node selection).
@@ -835,7 +835,7 @@ class StreamingPreprocessor:
         self.base_step_s = float(grid_step_s)
         self.max_gap_s = float(max_gap_s)
         self.vehicle_clock = bool(vehicle_clock)
-        self._p = np.array([grid_step_s, max_gap_s, sigma_k, position_floor_m, altitude_floor_m,
+        self._p = np.array([max_gap_s, sigma_k, position_floor_m, altitude_floor_m,
                             accel_slack_m_s2, reacquire_s, smooth_tau_s, smooth_threshold_sigma,
                             baro_tau_s], dtype=float)
         self._s = np.zeros(_NS)
