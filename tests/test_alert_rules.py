@@ -411,8 +411,7 @@ def test_service_alerts_a_simulated_breach_over_zenoh(tmp_path, udp_port):
 
     from monitor.sim import SimSpec, send_udp
 
-    from .conftest import free_port
-    from .test_service_e2e import Collector, start_service, stop_service, wait_listening
+    from .test_service_e2e import Collector, start_service, stop_service
 
     zone_enu = (300.0, 250.0, 60.0)
     spec = SimSpec(vehicles=1, seed=21, duration_s=90.0, vehicle_types=("multicopter",),
@@ -423,9 +422,8 @@ def test_service_alerts_a_simulated_breach_over_zenoh(tmp_path, udp_port):
     fence_file.write_text(json.dumps({"type": "FeatureCollection", "features": [{
         "type": "Feature", "properties": {"name": "zone", "type": "exclusion", "radius_m": zone_enu[2]},
         "geometry": {"type": "Point", "coordinates": [float(lon), float(lat)]}}]}))
-    zport, db = free_port(2), str(tmp_path / "alerts.db")
-    proc = start_service(udp_port, zport, db, "--geofence", str(fence_file))
-    session = wait_listening(proc, zport)
+    db = str(tmp_path / "alerts.db")
+    proc, session = start_service(udp_port, db, "--geofence", str(fence_file))
     got = Collector()
     sub = session.declare_subscriber("uavmon/vehicle/*/alert", got)
     time.sleep(0.5)

@@ -50,33 +50,39 @@ class Collector:
             return [p for k, p, _ in self.samples if k.endswith("/" + suffix)]
 
 
-def start_service(udp: int, zport: int, db: str, *extra: str) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "monitor.cli", "run", "--mavlink", f"udpin://127.0.0.1:{udp}",
-           "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--db", db, *extra]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    STARTED.append(proc)
-    return proc
+def start_service(udp: int, db: str, *extra: str, timeout: float = 20.0) -> tuple[subprocess.Popen, zenoh.Session]:
+    """A ``uavmon run`` listening for Zenoh on a free port, and a client session to it.
 
-
-def wait_listening(proc: subprocess.Popen, zport: int, timeout: float = 20.0) -> zenoh.Session:
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        if proc.poll() is not None:
-            raise AssertionError(f"service exited early:\n{proc.stdout.read()}")
-        try:
-            return zenoh_client(zport)
-        except Exception:
-            time.sleep(0.2)
-    raise AssertionError("service never listened on Zenoh")
+    The port is free when picked, not when the service binds it: another socket may take
+    it in between, so a service that exits because its port is in use is started again on
+    another."""
+    for _ in range(3):
+        zport = free_port(socket.SOCK_STREAM)
+        cmd = [sys.executable, "-m", "monitor.cli", "run", "--mavlink", f"udpin://127.0.0.1:{udp}",
+               "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--db", db, *extra]
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        STARTED.append(proc)
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            if proc.poll() is not None:
+                out = proc.stdout.read()
+                if "Address already in use" in out and f":{zport}" in out:
+                    break
+                raise AssertionError(f"service exited early:\n{out}")
+            try:
+                return proc, zenoh_client(zport)
+            except Exception:
+                time.sleep(0.2)
+        else:
+            raise AssertionError("service never listened on Zenoh")
+    raise AssertionError("service found no free Zenoh port in three tries")
 
 
 def start_watched(tmp_path, udp_port: int, name: str):
     """A service with a history file ``{name}.db`` and a report, and a Zenoh subscriber
     collecting its predictions: (process, session, subscriber, collector, db, report)."""
-    zport, db = free_port(2), str(tmp_path / f"{name}.db")
-    report = tmp_path / "report.json"
-    proc = start_service(udp_port, zport, db, "--report", str(report))
-    session = wait_listening(proc, zport)
+    db, report = str(tmp_path / f"{name}.db"), tmp_path / "report.json"
+    proc, session = start_service(udp_port, db, "--report", str(report))
     got = Collector()
     sub = session.declare_subscriber("uavmon/vehicle/*/prediction", got)
     return proc, session, sub, got, db, report
@@ -168,9 +174,8 @@ def test_vehicle_without_global_position_is_read_from_its_local_one(tmp_path, ud
     """An indoor vehicle (motion capture: LOCAL_POSITION_NED about a GPS_GLOBAL_ORIGIN, no
     GLOBAL_POSITION_INT) beside a GNSS one: both are predicted, and only the indoor one
     costs the extra subscription."""
-    zport, report = free_port(2), tmp_path / "report.json"
-    proc = start_service(udp_port, zport, str(tmp_path / "local.db"), "--report", str(report))
-    session = wait_listening(proc, zport)
+    report = tmp_path / "report.json"
+    proc, session = start_service(udp_port, str(tmp_path / "local.db"), "--report", str(report))
     got = Collector()
     sub = session.declare_subscriber("uavmon/vehicle/*/prediction", got)
     time.sleep(0.5)
@@ -200,7 +205,8 @@ def test_vehicle_without_global_position_is_read_from_its_local_one(tmp_path, ud
     preds = got.of("prediction")
     assert {p["vehicle_id"] for p in preds} == {21, 22}
     lat = [p["lat_deg"][0] for p in preds if p["vehicle_id"] == 21]
-    assert all(abs(x - (-35.36326)) < 2e-4 for x in lat)  # within 20 m of the origin it sent
     figures = json.loads(report.read_text())
+    # Within 20 m of the origin it sent (47.40 would be LOCAL_ORIGIN: the origin was lost).
+    assert all(abs(x - (-35.36326)) < 2e-4 for x in lat), (min(lat), max(lat), figures["per_vehicle"]["21"], out[-2000:])
     assert figures["ingest"]["local_position_taps"] == [21]
     assert figures["per_vehicle"]["21"]["local_position"] > 50

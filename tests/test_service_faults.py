@@ -12,15 +12,14 @@ import pytest
 from monitor.sim import SimSpec, send_udp
 
 from .conftest import free_port
-from .test_service_e2e import Collector, start_service, start_watched, stop_service, wait_listening
+from .test_service_e2e import Collector, start_service, start_watched, stop_service
 
 pytestmark = pytest.mark.integration
 
 
 def test_vehicle_lost_and_back_continues_its_flight(tmp_path, udp_port):
-    zport, db = free_port(2), str(tmp_path / "lost.db")
-    proc = start_service(udp_port, zport, db)
-    session = wait_listening(proc, zport)
+    db = str(tmp_path / "lost.db")
+    proc, session = start_service(udp_port, db)
     status, preds = Collector(), Collector()
     subs = [session.declare_subscriber("uavmon/vehicle/*/status", status),
             session.declare_subscriber("uavmon/vehicle/*/prediction", preds)]
@@ -61,12 +60,11 @@ def _fly(udp_port: int, seconds: float, vehicles: int = 2, seed: int = 4) -> Non
 
 
 def test_full_database_never_stops_publishing(tmp_path, udp_port):
-    zport, db = free_port(2), str(tmp_path / "full.db")
+    db = str(tmp_path / "full.db")
     cfg = tmp_path / "small.toml"
     cfg.write_text("[database]\nmax_size_mb = 0.15\nflush_interval_s = 0.2\n")
     report = tmp_path / "report.json"
-    proc = start_service(udp_port, zport, db, "--config", str(cfg), "--report", str(report))
-    session = wait_listening(proc, zport)
+    proc, session = start_service(udp_port, db, "--config", str(cfg), "--report", str(report))
     preds = Collector()
     sub = session.declare_subscriber("uavmon/vehicle/*/prediction", preds)
     time.sleep(0.5)
@@ -100,9 +98,8 @@ def _ingest_child(proc, timeout_s: float = 10.0):
 
 
 def test_sigkill_mid_flight_leaves_a_sound_database(tmp_path, udp_port):
-    zport, db = free_port(2), str(tmp_path / "killed.db")
-    proc = start_service(udp_port, zport, db)
-    session = wait_listening(proc, zport)
+    db = str(tmp_path / "killed.db")
+    proc, session = start_service(udp_port, db)
     session.close()
     child = _ingest_child(proc)
     _fly(udp_port, 6.0)
@@ -150,9 +147,7 @@ def test_loop_cpus_pin_the_loop_apart_from_every_helper(tmp_path, udp_port):
     loop, *rest = sorted(os.sched_getaffinity(0))
     cfg = tmp_path / "pin.toml"
     cfg.write_text(f"[service]\nloop_cpus = [{loop}]\nhelper_cpus = [{rest[0]}]\n")
-    zport = free_port(2)
-    proc = start_service(udp_port, zport, str(tmp_path / "pin.db"), "--config", str(cfg))
-    session = wait_listening(proc, zport)
+    proc, session = start_service(udp_port, str(tmp_path / "pin.db"), "--config", str(cfg))
     session.close()
     child = _ingest_child(proc)
     _fly(udp_port, 3.0, vehicles=1)  # the pinning is in place by the first status tick
@@ -174,9 +169,8 @@ def test_loop_cpus_pin_the_loop_apart_from_every_helper(tmp_path, udp_port):
 
 
 def test_long_reader_does_not_stall_the_service(tmp_path, udp_port):
-    zport, db = free_port(2), str(tmp_path / "read.db")
-    proc = start_service(udp_port, zport, db)
-    session = wait_listening(proc, zport)
+    db = str(tmp_path / "read.db")
+    proc, session = start_service(udp_port, db)
     preds = Collector()
     sub = session.declare_subscriber("uavmon/vehicle/*/prediction", preds)
     time.sleep(1.0)
