@@ -124,6 +124,12 @@ class Service:
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
         self._loop = loop
+        # First: a stop asked for while starting ends the start-up, through the shutdown.
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                loop.add_signal_handler(sig, self._stop.set)
+            except (NotImplementedError, RuntimeError):  # not the main thread
+                pass
         log.info("preparing the numeric core (the first run after an install compiles it, about 25 s)")
         took = warm_up(self.cfg)  # before any vehicle's update waits on a compiler
         log.info("numeric core ready in %.1f s", took)
@@ -138,11 +144,6 @@ class Service:
                                   store=_AlertStore(self.writer, self.flights) if self.writer else None,
                                   logger=logging.getLogger("uavmon.alerts"))
             self.sinks = [registry.load("uavmon.sinks", name)(context) for name in self.cfg.alerts.sinks]
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                try:
-                    loop.add_signal_handler(sig, self._stop.set)
-                except (NotImplementedError, RuntimeError):  # not the main thread
-                    pass
             self._runner_task = asyncio.create_task(self._runner(), name="vehicles")
             await self.ingest.start()
             self._pin()

@@ -97,6 +97,17 @@ def _ingest_child(proc, timeout_s: float = 10.0):
         time.sleep(0.1)
 
 
+def test_sigterm_while_starting_is_a_clean_stop(tmp_path, udp_port):
+    """SIGTERM the moment Zenoh listens, while the writer and MAVSDK are still starting:
+    the service stops through its shutdown (exit 0), not by the signal's default."""
+    db = str(tmp_path / "early.db")
+    proc, session = start_service(udp_port, db)
+    session.close()
+    code, _, out = stop_service(proc)
+    assert code == 0, out
+    assert sqlite3.connect(db).execute("PRAGMA integrity_check").fetchone() == ("ok",)
+
+
 def test_sigkill_mid_flight_leaves_a_sound_database(tmp_path, udp_port):
     db = str(tmp_path / "killed.db")
     proc, session = start_service(udp_port, db)
