@@ -44,7 +44,7 @@ class View:
 
     def __init__(self):
         self.latest: dict[int, dict[str, dict]] = {}
-        self.alerts: list[dict] = []
+        self.alerts: dict[str, dict] = {}  # by alert id, the latest refresh last
 
     def on_sample(self, sample) -> None:
         parts = str(sample.key_expr).split("/")
@@ -54,8 +54,9 @@ class View:
         except (ValueError, IndexError):
             return
         self.latest.setdefault(vid, {})[kind] = payload
-        if kind == "alert":
-            self.alerts.append(payload)
+        if kind == "alert":  # a standing alert is refreshed: one line per alert, not per refresh
+            self.alerts.pop(payload.get("id"), None)
+            self.alerts[payload.get("id")] = payload
 
     def render(self, elapsed_s: float) -> str:
         lines = [f"uavmon demo — {elapsed_s:5.0f} s — {len(self.latest)} vehicles",
@@ -74,7 +75,7 @@ class View:
             lines.append(f"{vid:>3} {status:7} {st.get('state', '?'):8} {st.get('confidence') or 0:4.2f}"
                          f" {tel.get('lat_deg') or 0:10.6f} {tel.get('lon_deg') or 0:10.6f}"
                          f" {tel.get('alt_m') or 0:6.1f} {plat:10.6f} {plon:10.6f} {rad:6.1f}  {alert}")
-        for a in self.alerts[-5:]:
+        for a in list(self.alerts.values())[-5:]:
             lines.append(f"  alert {a.get('level'):8} vehicle {a.get('vehicle_id')}: {a.get('message')}")
         return "\n".join(lines)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -71,6 +72,25 @@ def test_demo_runs_and_says_where_the_data_went(tmp_path):
     assert "History database:" in r.stdout and str(db) in r.stdout
     con = sqlite3.connect(db)
     assert con.execute("SELECT count(DISTINCT vehicle_id) FROM predictions").fetchone()[0] == 2
+
+
+def test_demo_lists_a_refreshed_alert_once():
+    """A standing advisory is re-sent as its time to breach changes: the demo's alert
+    lines show each alert once, with its newest message."""
+    from monitor.demo import View
+
+    class Sample:
+        def __init__(self, vid, payload):
+            self.key_expr = f"uavmon/vehicle/{vid}/alert"
+            self.payload = type("P", (), {"to_bytes": lambda _self: json.dumps(payload).encode()})()
+
+    view = View()
+    for ttb in (9.0, 8.5, 8.0):
+        view.on_sample(Sample(2, {"id": "2-zone-1", "level": "advisory", "vehicle_id": 2,
+                                  "message": f"in {ttb} s"}))
+    view.on_sample(Sample(3, {"id": "3-zone-1", "level": "warning", "vehicle_id": 3, "message": "soon"}))
+    lines = [l for l in view.render(1.0).splitlines() if l.startswith("  alert")]
+    assert lines == ["  alert advisory vehicle 2: in 8.0 s", "  alert warning  vehicle 3: soon"]
 
 
 def test_mavlink_port_in_use_is_one_line(tmp_path):
