@@ -66,10 +66,9 @@ class Router:
     def __init__(self, config_file: str | Path | None = None, overrides: dict[str, Any] | None = None,
                  proto: str = "tcp", port: int | None = None, env: dict[str, str] | None = None):
         self.config_file = str(config_file) if config_file else "-"
-        self.port = port or free_tcp_port()
-        self.endpoint = f"{proto}/127.0.0.1:{self.port}"
-        self.overrides = {"mode": "router", "listen/endpoints": [self.endpoint],
-                          "scouting/multicast/enabled": False, **(overrides or {})}
+        self.proto, self.port_chosen = proto, port is None
+        self.overrides = {"mode": "router", "scouting/multicast/enabled": False, **(overrides or {})}
+        self._listen_on(port or free_tcp_port())
         self.proc: subprocess.Popen | None = None
         self.log = None
         self.env = dict(env or {})
@@ -91,7 +90,14 @@ class Router:
             err = self.read_log()
             if time.monotonic() > deadline:
                 raise RuntimeError(f"router did not start on {self.endpoint}:\n{err[-2000:]}")
+            if self.port_chosen and not self.started_at and "Address already in use" in err:
+                self._listen_on(free_tcp_port())  # taken between its choice and the bind
             time.sleep(0.3)
+
+    def _listen_on(self, port: int) -> None:
+        self.port = port
+        self.endpoint = f"{self.proto}/127.0.0.1:{port}"
+        self.overrides["listen/endpoints"] = [self.endpoint]
 
     def kill(self) -> None:
         """SIGKILL: the router vanishes without closing anything, as in a crash."""
