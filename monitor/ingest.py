@@ -12,7 +12,8 @@ With ``service.active = true`` MAVSDK owns the links itself and talks as a groun
 
 Before MAVSDK sees a byte, ``monitor.frames`` splits it into frames so that the allow-list
 is kept, the number of tracked system ids is bounded (a burst from hundreds of unknown ids
-is counted, not tracked), and two sources claiming one system id are noticed and reported.
+is counted, not tracked), and two sources claiming one system id are noticed and reported;
+only the messages the taps read go on to MAVSDK (``FED_MESSAGE_IDS``).
 MAVSDK reports a new system only at a heartbeat, and a tap can subscribe to its messages only
 after that: a new system's frames wait (``HELD_FRAMES`` at most) until its tap exists, and then
 go to MAVSDK again from the first, so that its first messages are not lost.
@@ -70,6 +71,11 @@ HELD_FRAMES = 256
 STAMPS_KEPT = 1024
 _MESSAGE_IDS = {cls.msgname: cls.id for cls in mavlink2.mavlink_map.values()
                 if cls.msgname in MESSAGES + LOCAL_MESSAGES}
+#: The message ids MAVSDK is given: what the taps read, HEARTBEAT (which makes MAVSDK
+#: report a system) among them. A vehicle's other traffic (an autopilot streams some thirty
+#: kinds over a telemetry radio) is counted in ``frames_unused`` and would cost MAVSDK's
+#: parsing for nothing.
+FED_MESSAGE_IDS = frozenset(_MESSAGE_IDS.values())
 
 
 @dataclass(frozen=True)
@@ -403,6 +409,9 @@ class MavlinkIngest:
                 continue
             self._owner[sid] = (source, now)
             ok += 1
+            if frame.message_id not in FED_MESSAGE_IDS:
+                stats["frames_unused"] += 1
+                continue
             stamps = self._stamps.get(sid, _UNTAPPED)
             if stamps is _UNTAPPED:
                 self._hold(frame, received_s, accepted)

@@ -160,6 +160,41 @@ def test_two_sources_claiming_one_system_id_are_reported():
     assert report["conflict_frames"] == 10
 
 
+def test_messages_no_tap_reads_never_reach_mavsdk():
+    """A vehicle's other traffic (VFR_HUD, SYS_STATUS) is counted and kept from MAVSDK,
+    and its positions still arrive."""
+    from monitor.frames import split_frames
+
+    fed: list[bytes] = []
+
+    class Recorder:
+        def __init__(self, mavsdk):
+            self.mavsdk = mavsdk
+
+        def pass_received_raw_bytes(self, data):
+            fed.append(data)
+            self.mavsdk.pass_received_raw_bytes(data)
+
+        def __getattr__(self, name):
+            return getattr(self.mavsdk, name)
+
+    async def feed(ingest):
+        ingest.mavsdk = Recorder(ingest.mavsdk)
+        for k in range(10):
+            buf, mav = vehicle(6)
+            mav.vfr_hud_send(15.0, 15.2, 90, 50, 520.0, 0.5)
+            mav.sys_status_send(1, 1, 1, 500, 12000, 1000, 80, 0, 0, 0, 0, 0, 0)
+            ingest.feed(burst(6, k) + buf.take(), "udp:a")
+            await asyncio.sleep(0.02)
+
+    report, inboxes = asyncio.run(_run(ServiceConfig(mavlink=()), feed))
+    ids = {f.message_id for data in fed for f in split_frames(data)[0]}
+    assert ids == {mavlink2.MAVLINK_MSG_ID_HEARTBEAT, mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT}, ids
+    assert report["frames_unused"] == 20
+    names = [name for _, _, name, _ in inboxes[6]._items]
+    assert names.count("GLOBAL_POSITION_INT") >= 5, names
+
+
 def test_garbage_truncated_and_bad_crc_never_stop_ingest():
     good = burst(3, 1)
     buf, mav = vehicle(5)
