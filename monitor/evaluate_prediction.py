@@ -736,7 +736,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--probability", type=float, default=0.95)
     p.add_argument("--db", help="history database of a replayed flight: scored against --truth, "
                                 "or without it against the log's own later positions")
-    p.add_argument("--truth", help="the replayed simulator .tlog (its .truth.csv sidecar is read)")
+    p.add_argument("--truth", help="the replayed simulator .tlog: its .truth.csv sidecar, or an ArduPilot "
+                                   "SITL tlog's own SIMSTATE positions")
     p.add_argument("--out", default="prediction_eval", help="folder for the JSON table and PNGs")
     p.add_argument("--no-plots", action="store_true")
 

@@ -199,6 +199,9 @@ def evaluate_database(db_path: str, truth_path: str, skip_s: float) -> np.ndarra
         truths = read_truth(truth_path)
     except FileNotFoundError:
         raise InputError(f"{truth_path}: no truth sidecar found") from None
+    if not any(np.isin(tr.state, FLIGHT_STATES).any() for tr in truths):
+        raise InputError(f"{truth_path}: its truth has no flight states (an ArduPilot SITL log's "
+                         "SIMSTATE gives positions only)")
     try:
         con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
         rows = con.execute("SELECT vehicle_id, t, state FROM states ORDER BY vehicle_id, t").fetchall()

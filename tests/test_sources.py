@@ -745,3 +745,39 @@ def test_a_tlog_vehicle_with_local_positions_only(tmp_path):
     assert (mine[-1].vn_m_s, mine[-1].ve_m_s) == pytest.approx((1.0, 0.5))
     other = [s for s in samples if s.vehicle_id == 2][-1]
     assert other.lat_deg == pytest.approx(position_north(2.0 + 4.9)[0], abs=1e-7)
+
+
+def test_sitl_truth_from_simstate_on_the_replay_time_base(tmp_path):
+    """An ArduPilot SITL tlog carries its truth in SIMSTATE, sent right after ATTITUDE and
+    recorded late when the link stalls, like every message: on the ATTITUDE's time it lands
+    on the time the replay gives the positions."""
+    from monitor.errors import InputError
+    from monitor.sim import read_truth
+
+    log, rec = Tlog(tmp_path / "sitl.tlog"), 0.0
+    for k in range(200):
+        boot = 10.0 + 0.25 * k
+        lat = LAT0 + 20.0 * boot / M_PER_DEG_LAT  # north at 20 m/s
+        stalled = k % 40 >= 30  # the link stalls, then delivers the queue at once
+        rec = max(rec + 0.0005, BOOT_UNIX + (10.0 + 0.25 * (k - k % 40 + 40) if stalled else boot))
+        if k % 4 == 0:
+            log.add(rec, 1, 1, heartbeat(kind=mavlink2.MAV_TYPE_FIXED_WING))
+        log.add(rec, 1, 1, gpi(boot, lat, LON0, ALT0, vn=20.0))
+        log.add(rec, 1, 1, attitude(boot))
+        log.add(rec, 1, 1, mavlink2.MAVLink_simstate_message(
+            0, 0, 0, 0, 0, 0, 0, 0, 0, int(round(lat * 1e7)), int(round(LON0 * 1e7))))
+    path = log.write()
+    samples, _ = read_all(path)
+    (truth,) = read_truth(path)
+    t = np.array([s.t_s for s in samples])
+    lat = np.array([s.lat_deg for s in samples])
+    gap_m = np.abs(np.interp(t, truth.t_unix_s, truth.lat_deg) - lat) * M_PER_DEG_LAT
+    assert len(samples) == len(truth) == 200 and gap_m.max() < 0.05, gap_m.max()
+    assert np.allclose(truth.alt_m, ALT0) and truth.system_id == 1
+    with pytest.raises(InputError, match="no SIMSTATE"):
+        read_truth(Tlog(tmp_path / "plain.tlog").write())
+    from monitor.evaluate_states import evaluate_database
+
+    (tmp_path / "any.db").write_bytes(b"")
+    with pytest.raises(InputError, match="no flight states"):  # positions only: no states to score
+        evaluate_database(str(tmp_path / "any.db"), path, 0.0)

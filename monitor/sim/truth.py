@@ -3,7 +3,8 @@
 In: a vehicle's true path (``KinTrack``), the GLOBAL_POSITION_INT stream that was
 scheduled, and the home frame. Out: a ``TruthTrack`` (one row per scheduled
 GLOBAL_POSITION_INT, whether the link delivered it or not), and its CSV form
-(``write_truth_csv`` / ``read_truth``).
+(``write_truth_csv`` / ``read_truth``). ``simstate_truth`` reads the truth of another
+simulator: the SIMSTATE an ArduPilot SITL tlog carries.
 
 ``state`` is the commanded segment's flight state; ``seg_index`` counts segments from 0,
 ``seg_t_s`` is the time since the segment began and ``seg_turned_deg`` the course turned
@@ -124,9 +125,12 @@ def write_track_csv(path: str, truths: list[TruthTrack], noise_m: float = 0.002,
 
 
 def read_truth(path: str) -> list[TruthTrack]:
-    """Read a truth sidecar back (give the ``.truth.csv`` or the ``.tlog`` path)."""
+    """Read a truth sidecar back (give the ``.truth.csv`` or the ``.tlog`` path); a tlog
+    without one is read for ArduPilot SITL's own truth (``simstate_truth``)."""
     p = truth_path(path)
     if not os.path.exists(p):
+        if path != p and os.path.isfile(path):
+            return simstate_truth(path)
         raise InputError(f"no truth file {p}")
     with open(p, newline="") as f:
         reader = csv.reader(f)
@@ -153,4 +157,69 @@ def read_truth(path: str) -> list[TruthTrack]:
             system_id=sid, vehicle_type=vrows[0][idx["vehicle_type"]],
             state=np.array(get("state")), seg_index=np.array(get("seg_index"), dtype=np.int64),
             sent=(np.array(get("sent"), dtype=np.int8) if "sent" in idx else None), **kw))
+    return out
+
+
+def simstate_truth(path: str) -> list[TruthTrack]:
+    """The truth an ArduPilot SITL tlog carries: its SIMSTATE messages, the simulator's own
+    position of each vehicle (latitude and longitude; the altitude, which SIMSTATE lacks,
+    from the vehicle's GLOBAL_POSITION_INT).
+
+    SIMSTATE has no clock of its own, and a ground station records a message when it
+    arrives, late by whatever held up its burst (in a SITL log half a second and more).
+    ArduPilot sends it in the ATTITUDE's stream, right after it: each SIMSTATE takes the
+    time of the ATTITUDE recorded just before it, placed as the replay places every
+    message (``monitor.sources.tlog``: its vehicle time plus the 1st percentile of record
+    time − vehicle time). One boot per vehicle is assumed; the flight state is not known
+    (``""``).
+    """
+    from pymavlink import mavutil
+
+    try:
+        log = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
+    except OSError as e:
+        raise InputError(f"{path}: cannot read ({e.strerror})") from e
+    sim: dict[int, list] = {}
+    clocks: dict[tuple[int, str], list] = {}  # (system, ATTITUDE | GLOBAL_POSITION_INT): (record, vehicle time)
+    alts: dict[int, list] = {}
+    last_attitude: dict[int, float] = {}
+    while (msg := log.recv_match(type=["SIMSTATE", "ATTITUDE", "GLOBAL_POSITION_INT"],
+                                 blocking=False)) is not None:
+        sid, kind = msg.get_srcSystem(), msg.get_type()
+        if kind == "SIMSTATE":
+            if sid in last_attitude:
+                sim.setdefault(sid, []).append((last_attitude.pop(sid), msg.lat * 1e-7, msg.lng * 1e-7))
+            continue
+        boot = msg.time_boot_ms * 1e-3
+        clocks.setdefault((sid, kind), []).append((msg._timestamp, boot))
+        if kind == "ATTITUDE":
+            last_attitude[sid] = boot
+        else:
+            alts.setdefault(sid, []).append((boot, msg.alt * 1e-3))
+    log.close()
+
+    def offset(sid: int, kind: str) -> float:
+        rec = np.array(clocks[(sid, kind)])
+        return float(np.percentile(rec[:, 0] - rec[:, 1], 1))
+
+    out = []
+    for sid in sorted(sim):
+        if len(sim[sid]) < 2 or len(alts.get(sid, ())) < 2:
+            continue
+        ss, al = np.array(sim[sid]), np.array(alts[sid])
+        t = ss[:, 0] + offset(sid, "ATTITUDE")
+        order = np.argsort(t, kind="stable")
+        t, lat, lon = t[order], ss[order, 1], ss[order, 2]
+        keep = np.concatenate([[True], np.diff(t) > 0])
+        t, lat, lon = t[keep], lat[keep], lon[keep]
+        by_time = np.argsort(al[:, 0], kind="stable")
+        alt = np.interp(t, al[by_time, 0] + offset(sid, "GLOBAL_POSITION_INT"), al[by_time, 1])
+        frame = LocalFrame(float(lat[0]), float(lon[0]), float(alt[0]))
+        e, n, u = frame.to_enu(lat, lon, alt)
+        ve, vn, vu = (np.gradient(a, t) for a in (e, n, u))
+        k = len(t)
+        out.append(TruthTrack(sid, "", t, lat, lon, alt, e, n, u, ve, vn, vu, np.array([""] * k),
+                              np.zeros(k, np.int64), np.zeros(k), np.zeros(k), np.ones(k, np.int8)))
+    if not out:
+        raise InputError(f"{path}: no truth sidecar ({truth_path(path)}) and no SIMSTATE after an ATTITUDE")
     return out
