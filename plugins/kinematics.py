@@ -326,7 +326,11 @@ def track_velocities(rows, use_reported_velocity=True):
     half = max(2, int(round(0.5 / max(step, 1e-3))))
     if use_reported_velocity and n >= 3:
         first = max(n - 20, 0)
-        v_fit, _ = fitted_velocity(t[first:], pos[first:])
+        if n - first >= 5:  # the end slope of a quadratic: a line's is the chord's, off in a turn
+            coef, _, _ = robust_poly_fit(t[first:] - t[n - 1], pos[first:], 2, 3.0, 2)
+            v_fit = coef[:, 1].copy()
+        else:
+            v_fit, _ = fitted_velocity(t[first:], pos[first:])
         if velocity_consistent(rows[n - 1, 4:7], v_fit, 2.0):
             vel = rows[:, 4:7].copy()
             good = np.ones(n, dtype=np.bool_)

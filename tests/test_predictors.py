@@ -338,6 +338,28 @@ def test_a_1_hz_track_stretches_the_window_and_keeps_the_reported_velocity():
     assert k.speed_h == pytest.approx(10.3)
 
 
+@pytest.mark.parametrize("reported, used", [("true", True), ("zero", False)])
+def test_reported_velocity_in_a_tight_slow_link_turn_is_checked_against_the_tangent(reported, used):
+    """A fixed-wing loitering at 25 m/s, 0.3 rad/s, at 4 Hz: over a 2.75 s window a line
+    through the positions follows the chord, 24 deg (10 m/s) off the true velocity, beyond
+    the check's tolerance; the quadratic's end slope is the tangent. A zero velocity is
+    still refused."""
+    from plugins.kinematics import track_velocities
+
+    w, r = 0.3, 25.0 / 0.3
+    t = np.arange(0.0, 10.01, 0.25)
+    a = w * t
+    rows = np.zeros((len(t), len(COL)))
+    rows[:, COL["t_s"]], rows[:, COL["u_m"]] = t, 60.0
+    rows[:, COL["e_m"]], rows[:, COL["n_m"]] = r * np.cos(a), r * np.sin(a)
+    if reported == "true":
+        rows[:, COL["ve_m_s"]], rows[:, COL["vn_m_s"]] = -r * w * np.sin(a), r * w * np.cos(a)
+    vel, was_used = track_velocities(rows[-12:], True)
+    assert was_used == used
+    if used:
+        assert np.allclose(vel[-1, :2], rows[-1, [COL["ve_m_s"], COL["vn_m_s"]]])
+
+
 def test_fit_circle_recovers_centre_and_radius():
     a = np.linspace(0, 4, 50)
     pts = np.stack([3 + 20 * np.cos(a), -7 + 20 * np.sin(a)], axis=1)
