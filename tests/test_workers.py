@@ -19,7 +19,8 @@ import zenoh
 import monitor.config as config_mod
 from monitor.bus import default_worker_id
 
-from .zenoh_util import (ROOT, Inbox, wait_until, MavlinkFeed, Proc, Router, free_udp_port, liveliness_tokens,
+from .conftest import free_port
+from .zenoh_util import (ROOT, Inbox, wait_until, MavlinkFeed, Proc, Router, liveliness_tokens,
                          open_client, write_circle_fence)
 
 pytestmark = pytest.mark.integration
@@ -56,7 +57,7 @@ def _vehicles(inbox: Inbox, suffix: str) -> set[int]:
 def test_two_workers_share_one_router_as_one_fleet(tmp_path):
     router = Router().start()
     fence = write_circle_fence(tmp_path / "fence.geojson")
-    ports = {"a": free_udp_port(), "b": free_udp_port()}
+    ports = {"a": free_port(), "b": free_port()}
     fleets = {"a": (1, 2), "b": (11, 12)}
     workers = {w: Proc("run", "--mavlink", f"udpin://127.0.0.1:{ports[w]}",
                        "--zenoh-connect", router.endpoint,

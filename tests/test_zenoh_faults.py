@@ -20,7 +20,8 @@ from monitor.alerts_cli import subscribe_alerts
 from monitor.bus import Bus
 from monitor.config import ZenohConfig
 
-from .zenoh_util import (Inbox, MavlinkFeed, Proc, Router, free_udp_port, open_client,
+from .conftest import free_port
+from .zenoh_util import (Inbox, MavlinkFeed, Proc, Router, open_client,
                          write_circle_fence)
 
 pytestmark = pytest.mark.integration
@@ -183,7 +184,7 @@ def _printed_ids(proc: Proc) -> set[str]:
 
 def test_service_process_rides_out_a_router_restart(tmp_path, router):
     """A real ``uavmon run`` (client) and ``uavmon alerts``; vehicles 3-5 fly only in the outage."""
-    udp, db = free_udp_port(), str(tmp_path / "restart.db")
+    udp, db = free_port(), str(tmp_path / "restart.db")
     fence = write_circle_fence(tmp_path / "fence.geojson")
     service = Proc("run", "--mavlink", f"udpin://127.0.0.1:{udp}", "--zenoh-connect", router.endpoint,
                    "--db", db, "--geofence", str(fence))
@@ -235,7 +236,7 @@ def test_service_process_rides_out_a_router_restart(tmp_path, router):
 
 
 def test_service_process_starts_without_a_router_and_publishes_once_one_appears(tmp_path):
-    udp, db = free_udp_port(), str(tmp_path / "late.db")
+    udp, db = free_port(), str(tmp_path / "late.db")
     fence = write_circle_fence(tmp_path / "fence.geojson")
     router = Router()
     service = Proc("run", "--mavlink", f"udpin://127.0.0.1:{udp}", "--zenoh-connect", router.endpoint,

@@ -25,7 +25,8 @@ from monitor.alerts_cli import subscribe_alerts
 from monitor.bus import Bus
 from monitor.config import ZenohConfig
 
-from .zenoh_util import (DEPLOY_ZENOH, Inbox, MavlinkFeed, Proc, Router, client_config, free_udp_port,
+from .conftest import free_port
+from .zenoh_util import (DEPLOY_ZENOH, Inbox, MavlinkFeed, Proc, Router, client_config,
                          liveliness_tokens, make_certs, open_client, write_circle_fence,
                          write_config)
 
@@ -258,7 +259,7 @@ def test_service_process_behind_the_acl_router_is_followed_by_uavmon_alerts(pki,
                                   "connect/endpoints": [endpoint]})
     for f in (service_file, consumer_file):
         os.chmod(f, 0o600)
-    udp = free_udp_port()
+    udp = free_port()
     toml = tmp_path / "uavmon.toml"
     toml.write_text(f'[zenoh]\nmode = "client"\nconnect = ["{endpoint}"]\nconfig_file = "{service_file}"\n')
     fence = write_circle_fence(tmp_path / "fence.geojson")

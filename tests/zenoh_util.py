@@ -29,6 +29,8 @@ import zenoh
 
 from monitor.bus import RECONNECT
 
+from .conftest import free_port
+
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY_ZENOH = ROOT / "deploy" / "zenoh"
 
@@ -54,12 +56,6 @@ session.close()
 """
 
 
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class Router:
     """A Zenoh router in its own process, listening on ``{proto}/127.0.0.1:{port}``."""
 
@@ -68,7 +64,7 @@ class Router:
         self.config_file = str(config_file) if config_file else "-"
         self.proto, self.port_chosen = proto, port is None
         self.overrides = {"mode": "router", "scouting/multicast/enabled": False, **(overrides or {})}
-        self._listen_on(port or free_tcp_port())
+        self._listen_on(port or free_port(socket.SOCK_STREAM))
         self.proc: subprocess.Popen | None = None
         self.log = None
         self.env = dict(env or {})
@@ -91,7 +87,7 @@ class Router:
             if time.monotonic() > deadline:
                 raise RuntimeError(f"router did not start on {self.endpoint}:\n{err[-2000:]}")
             if self.port_chosen and not self.started_at and "Address already in use" in err:
-                self._listen_on(free_tcp_port())  # taken between its choice and the bind
+                self._listen_on(free_port(socket.SOCK_STREAM))  # taken between its choice and the bind
             time.sleep(0.3)
 
     def _listen_on(self, port: int) -> None:
@@ -425,9 +421,3 @@ def write_circle_fence(path: Path, lat_deg: float = 47.3977, lon_deg: float = 8.
         "geometry": {"type": "Point", "coordinates": [lon_deg, lat_deg]}}]}
     path.write_text(json.dumps(fence), encoding="utf-8")
     return path
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
