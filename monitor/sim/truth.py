@@ -169,51 +169,47 @@ def simstate_truth(path: str) -> list[TruthTrack]:
     arrives, late by whatever held up its burst (in a SITL log half a second and more).
     ArduPilot sends it in the ATTITUDE's stream, right after it: each SIMSTATE takes the
     time of the ATTITUDE recorded just before it, placed as the replay places every
-    message (``monitor.sources.tlog``: its vehicle time plus the 1st percentile of record
-    time − vehicle time). One boot per vehicle is assumed; the flight state is not known
-    (``""``).
+    message (``monitor.sources.timebase.align``). The flight state is not known (``""``).
     """
     from pymavlink import mavutil
+
+    from ..sources.timebase import align
 
     try:
         log = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
     except OSError as e:
         raise InputError(f"{path}: cannot read ({e.strerror})") from e
-    sim: dict[int, list] = {}
-    clocks: dict[tuple[int, str], list] = {}  # (system, ATTITUDE | GLOBAL_POSITION_INT): (record, vehicle time)
-    alts: dict[int, list] = {}
-    last_attitude: dict[int, float] = {}
+    attitudes: dict[int, list] = {}  # (record time, vehicle time)
+    positions: dict[int, list] = {}  # (record time, vehicle time, altitude)
+    sim: dict[int, list] = {}  # (index of the ATTITUDE before it, lat, lon)
+    unmatched: set[int] = set()  # systems whose newest ATTITUDE no SIMSTATE has taken yet
     while (msg := log.recv_match(type=["SIMSTATE", "ATTITUDE", "GLOBAL_POSITION_INT"],
                                  blocking=False)) is not None:
         sid, kind = msg.get_srcSystem(), msg.get_type()
         if kind == "SIMSTATE":
-            if sid in last_attitude:
-                sim.setdefault(sid, []).append((last_attitude.pop(sid), msg.lat * 1e-7, msg.lng * 1e-7))
-            continue
-        boot = msg.time_boot_ms * 1e-3
-        clocks.setdefault((sid, kind), []).append((msg._timestamp, boot))
-        if kind == "ATTITUDE":
-            last_attitude[sid] = boot
+            if sid in unmatched:
+                unmatched.discard(sid)
+                sim.setdefault(sid, []).append((len(attitudes[sid]) - 1, msg.lat * 1e-7, msg.lng * 1e-7))
+        elif kind == "ATTITUDE":
+            attitudes.setdefault(sid, []).append((msg._timestamp, msg.time_boot_ms * 1e-3))
+            unmatched.add(sid)
         else:
-            alts.setdefault(sid, []).append((boot, msg.alt * 1e-3))
+            positions.setdefault(sid, []).append((msg._timestamp, msg.time_boot_ms * 1e-3, msg.alt * 1e-3))
     log.close()
-
-    def offset(sid: int, kind: str) -> float:
-        rec = np.array(clocks[(sid, kind)])
-        return float(np.percentile(rec[:, 0] - rec[:, 1], 1))
 
     out = []
     for sid in sorted(sim):
-        if len(sim[sid]) < 2 or len(alts.get(sid, ())) < 2:
+        if len(sim[sid]) < 2 or len(positions.get(sid, ())) < 2:
             continue
-        ss, al = np.array(sim[sid]), np.array(alts[sid])
-        t = ss[:, 0] + offset(sid, "ATTITUDE")
+        ss, att, gp = np.array(sim[sid]), np.array(attitudes[sid]), np.array(positions[sid])
+        t = align(att[:, 0], att[:, 1])[0][ss[:, 0].astype(int)]
         order = np.argsort(t, kind="stable")
         t, lat, lon = t[order], ss[order, 1], ss[order, 2]
         keep = np.concatenate([[True], np.diff(t) > 0])
         t, lat, lon = t[keep], lat[keep], lon[keep]
-        by_time = np.argsort(al[:, 0], kind="stable")
-        alt = np.interp(t, al[by_time, 0] + offset(sid, "GLOBAL_POSITION_INT"), al[by_time, 1])
+        gp_t = align(gp[:, 0], gp[:, 1])[0]
+        by_time = np.argsort(gp_t, kind="stable")
+        alt = np.interp(t, gp_t[by_time], gp[by_time, 2])
         frame = LocalFrame(float(lat[0]), float(lon[0]), float(alt[0]))
         e, n, u = frame.to_enu(lat, lon, alt)
         ve, vn, vu = (np.gradient(a, t) for a in (e, n, u))
