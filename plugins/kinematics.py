@@ -314,38 +314,50 @@ def local_slope_velocity(t, pos, half_window=4):
     return v
 
 
+#: The newest rows the reported velocity is checked against.
+CHECK_ROWS = 20
+
+
 @compiled
 def track_velocities(rows, use_reported_velocity=True):
     """(N, 3) velocities of ``rows``: the reported ones when the newest agrees with the
     positions (rows without one take the position slope), else local position slopes.
     Also whether the reported velocity was used."""
     n = len(rows)
+    if not (use_reported_velocity and n >= 3):
+        return velocities_against(rows, None)
+    first = max(n - CHECK_ROWS, 0)
+    t, pos = rows[first:, 0], rows[first:, 1:4]
+    if n - first >= 5:  # the end slope of a quadratic: a line's is the chord's, off in a turn
+        coef, _, _ = robust_poly_fit(t - t[-1], pos, 2, 3.0, 2)
+        return velocities_against(rows, coef[:, 1].copy())
+    return velocities_against(rows, fitted_velocity(t, pos)[0])
+
+
+@compiled
+def velocities_against(rows, v_positions):
+    """``track_velocities`` given the positions' velocity at the newest row
+    (``v_positions``; None: do not use the reported velocities)."""
+    n = len(rows)
     t = rows[:, 0]
     pos = rows[:, 1:4]
     step = t[n - 1] - t[n - 2] if n > 1 else 0.1
     half = max(2, int(round(0.5 / max(step, 1e-3))))
-    if use_reported_velocity and n >= 3:
-        first = max(n - 20, 0)
-        if n - first >= 5:  # the end slope of a quadratic: a line's is the chord's, off in a turn
-            coef, _, _ = robust_poly_fit(t[first:] - t[n - 1], pos[first:], 2, 3.0, 2)
-            v_fit = coef[:, 1].copy()
-        else:
-            v_fit, _ = fitted_velocity(t[first:], pos[first:])
-        if velocity_consistent(rows[n - 1, 4:7], v_fit, 2.0):
-            vel = rows[:, 4:7].copy()
-            good = np.ones(n, dtype=np.bool_)
-            all_good = True
+    if v_positions is not None and velocity_consistent(rows[n - 1, 4:7], v_positions, 2.0):
+        vel = rows[:, 4:7].copy()
+        good = np.ones(n, dtype=np.bool_)
+        all_good = True
+        for i in range(n):
+            for c in range(3):
+                if not math.isfinite(vel[i, c]):
+                    good[i] = False
+                    all_good = False
+        if not all_good:
+            slopes = local_slope_velocity(t, pos, half)
             for i in range(n):
-                for c in range(3):
-                    if not math.isfinite(vel[i, c]):
-                        good[i] = False
-                        all_good = False
-            if not all_good:
-                slopes = local_slope_velocity(t, pos, half)
-                for i in range(n):
-                    if not good[i]:
-                        vel[i] = slopes[i]
-            return vel, True
+                if not good[i]:
+                    vel[i] = slopes[i]
+        return vel, True
     return local_slope_velocity(t, pos, half), False
 
 
@@ -552,7 +564,10 @@ def _kinematics(rows, use_reported_velocity, wmax, with_rates, long_rows):
     tc = rows[:, 0] - rows[-1, 0]
     coef, keep, resid = robust_poly_fit(tc, rows[:, 1:4], 2, 3.0, 2)
     p0, v, acc = coef[:, 0].copy(), coef[:, 1].copy(), 2.0 * coef[:, 2]
-    vels, reported = track_velocities(rows, use_reported_velocity)
+    if use_reported_velocity and n <= CHECK_ROWS:  # the check's own fit: the one just made
+        vels, reported = velocities_against(rows, v.copy())
+    else:
+        vels, reported = track_velocities(rows, use_reported_velocity)
     if reported:
         v = vels[-1].copy()
     sp_series = np.hypot(vels[:, 0], vels[:, 1])
