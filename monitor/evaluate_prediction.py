@@ -18,7 +18,9 @@ PNG figures in ``--out``:
   10 s, and the ratios of the default predictor to constant velocity and to the best
   single baseline (coordinated turn or IMM);
 * the coverage of the envelope (the share of true positions inside the sphere of the
-  published radius) per horizon and per state, recognised and true;
+  published radius) per horizon and per state, recognised and true; for each of the
+  default's cells outside ``COVERAGE_BAND``, how far its vehicles alone can move it (a
+  cell's predictions are not independent: a receiver's bias is the vehicle's all flight);
 * Figures 6–7: predicted paths, true paths and tubes (``fig6_paths_<model>.png``).
 
 Scoring rules: every update after the track holds ``MIN_ROWS`` rows is a prediction
@@ -62,6 +64,8 @@ DEFAULT_VARIANT = "state_aware"
 #: (``random``, ``stopgo``) or the independent guidance-law flights of ``sim.waypoints``.
 EVAL_SCENARIOS = ("random", "waypoints", "stopgo")
 REPORT_HORIZONS_S = (1.0, 3.0, 5.0, 10.0)
+#: The share of true positions the 95 % envelope should hold, per horizon and state.
+COVERAGE_BAND = (0.92, 0.98)
 
 
 # ------------------------------------------------------------------------------ truth
@@ -374,6 +378,8 @@ def summarise(arr: dict[str, Any], hs: np.ndarray, variants: Iterable[str]) -> d
                     sel = ok & (arr[key] == s)
                     cov[key].setdefault(s, {})[f"{h:g}"] = float(np.mean(inside[sel, k])) if sel.sum() >= 20 else math.nan
         cov["mean_radius_5s_m"] = float(np.nanmean(r[:, horizon_index(hs, 5.0)]))
+        if v == DEFAULT_VARIANT and "vehicle" in arr:
+            cov["out_of_band"] = out_of_band(cov, inside, d, arr, hs)
         out["coverage"][v] = cov
     n_states = {s: int(np.sum(arr["truth_state"] == s)) for s in FLIGHT_STATES}
     out["n_by_truth_state"] = n_states
@@ -404,6 +410,43 @@ def summarise(arr: dict[str, Any], hs: np.ndarray, variants: Iterable[str]) -> d
         ratios["by_link"] = by_link
         out["ratios"] = ratios
     return out
+
+
+def vehicle_interval(hits: np.ndarray, vehicles: np.ndarray, draws: int = 1000,
+                     level: float = 0.90, seed: int = 0) -> tuple[float, float]:
+    """The ``level`` interval of a share of ``hits`` when its vehicles are drawn again with
+    replacement (a cluster bootstrap: each vehicle's predictions stay together)."""
+    _, inv = np.unique(vehicles, return_inverse=True)
+    k = int(inv.max()) + 1
+    h = np.bincount(inv, weights=hits.astype(float), minlength=k)
+    n = np.bincount(inv, minlength=k).astype(float)
+    w = np.random.default_rng(seed).multinomial(k, np.full(k, 1.0 / k), size=draws)
+    share = (w @ h) / np.maximum(w @ n, 1.0)
+    lo, hi = np.quantile(share, [(1.0 - level) / 2.0, (1.0 + level) / 2.0])
+    return float(lo), float(hi)
+
+
+def out_of_band(cov: dict[str, Any], inside: np.ndarray, d: np.ndarray, arr: dict[str, Any],
+                hs: np.ndarray) -> list[dict[str, Any]]:
+    """The coverage cells (true or recognised state, horizon 1…10 s) outside
+    ``COVERAGE_BAND``, each with its count, its vehicles and ``vehicle_interval``."""
+    vehicle = np.asarray(arr["flight"]) * 1000 + np.asarray(arr["vehicle"]) if "flight" in arr \
+        else np.asarray(arr["vehicle"])
+    cells = []
+    for key in ("truth_state", "state"):
+        for s in FLIGHT_STATES:
+            for h in range(1, 11):
+                share = cov[key][s].get(f"{h:g}", math.nan)
+                if not (share < COVERAGE_BAND[0] or share > COVERAGE_BAND[1]):
+                    continue
+                k = horizon_index(hs, float(h))
+                sel = np.isfinite(d[:, k]) & (arr[key] == s)
+                lo, hi = vehicle_interval(inside[sel, k], vehicle[sel])
+                cells.append({"by": key, "state": s, "horizon_s": h, "coverage": share,
+                              "n": int(sel.sum()), "vehicles": int(len(np.unique(vehicle[sel]))),
+                              "interval90": [lo, hi],
+                              "wholly_outside": bool(hi < COVERAGE_BAND[0] or lo > COVERAGE_BAND[1])})
+    return cells
 
 
 def format_table(summary: dict[str, Any]) -> str:
@@ -439,6 +482,17 @@ def format_table(summary: dict[str, Any]) -> str:
         for s in FLIGHT_STATES:
             lines.append(f"  {s:<9}" + "".join(f"{cov['state'][s].get(f'{h:g}', math.nan):7.3f}"
                                                  for h in (1, 2, 3, 4, 5, 6, 7, 8, 9, 10)))
+        cells = cov.get("out_of_band")
+        if cells is not None:
+            lo, hi = COVERAGE_BAND
+            lines.append(f"  {len(cells)} cell(s) outside {100 * lo:.0f}-{100 * hi:.0f} %, "
+                         f"{sum(c['wholly_outside'] for c in cells)} of them with the 90 % interval "
+                         "of their vehicles drawn again (1000 draws) wholly outside:")
+            for c in cells:
+                lines.append(f"    {'true' if c['by'] == 'truth_state' else 'recognised'} {c['state']} "
+                             f"{c['horizon_s']} s: {c['coverage']:.3f} (n {c['n']}, {c['vehicles']} vehicles; "
+                             f"{c['interval90'][0]:.3f}-{c['interval90'][1]:.3f})"
+                             + ("  outside" if c["wholly_outside"] else ""))
     if "ratios" in summary:
         r = summary["ratios"]
         lines += ["", f"default ({DEFAULT_VARIANT}) / constant velocity: 1 s {r['vs_cv_1s']:.3f}, "

@@ -34,7 +34,7 @@ from filterpy.kalman import IMMEstimator, KalmanFilter
 from monitor.protocols import PredictedPath
 from monitor.track import COL, Track
 from monitor.jit import compiled
-from plugins.kinematics import (COURSE_MIN_SPEED_M_S, MAX_TURN_RATE_DEG_S, fitted_velocity,
+from plugins.kinematics import (COURSE_MIN_SPEED_M_S, MAX_TURN_RATE_DEG_S, MIN_FIT_ROWS, fitted_velocity,
                                 robust_poly_fit, velocity_consistent)
 
 _VEL = slice(COL["ve_m_s"], COL["vu_m_s"] + 1)
@@ -189,7 +189,10 @@ class TrackCursor:
 
 
 class _RowVelocityCheck:
-    """Decides per row whether the reported velocity agrees with the recent positions."""
+    """Decides per row whether the reported velocity agrees with the recent positions: the
+    slope of a line through the rows of the last ``window_s``. On a slow link (1 Hz), where
+    those are fewer than four, the end slope of a robust quadratic through the newest
+    ``MIN_FIT_ROWS`` (over their longer span a line's slope would be a turn's chord)."""
 
     def __init__(self, window_s: float = 2.0):
         self.window_s = window_s
@@ -205,13 +208,18 @@ class _RowVelocityCheck:
         t = float(row[0])
         self._t.append(t)
         self._p.append(row[_POS].copy())
-        while self._t and self._t[0] < t - self.window_s:
+        while len(self._t) > MIN_FIT_ROWS and self._t[0] < t - self.window_s:
             self._t.pop(0)
             self._p.pop(0)
         v_rep = row[_VEL]
         if len(self._t) < 4 or not np.all(np.isfinite(v_rep)):
             return None
-        v_fit, _ = fitted_velocity(np.asarray(self._t), np.asarray(self._p))
+        times, pos = np.asarray(self._t), np.asarray(self._p)
+        recent = times >= t - self.window_s
+        if recent.sum() >= 4:
+            v_fit = fitted_velocity(times[recent], pos[recent])[0]
+        else:
+            v_fit = robust_poly_fit(times - t, pos, 2, 3.0, 2)[0][:, 1].copy()
         return v_rep.copy() if velocity_consistent(v_rep, v_fit) else None
 
 

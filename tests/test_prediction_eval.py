@@ -52,6 +52,26 @@ def test_summary_table_and_ratios(small_run):
                         / summary["variants"]["constant_velocity"]["fde_5s"])
     text = ev.format_table(summary)
     assert "Figure 8" in text and "state_aware" in text and "recognition" in text
+    cov = summary["coverage"]["state_aware"]
+    listed = {(c["by"], c["state"], c["horizon_s"]) for c in cov["out_of_band"]}
+    for key in ("truth_state", "state"):
+        for s in FLIGHT_STATES:
+            for h in range(1, 11):
+                share = cov[key][s][f"{h:g}"]
+                out = share < ev.COVERAGE_BAND[0] or share > ev.COVERAGE_BAND[1]
+                assert ((key, s, h) in listed) == out, (key, s, h, share)
+    for c in cov["out_of_band"]:
+        assert c["interval90"][0] <= c["coverage"] <= c["interval90"][1] and 1 <= c["vehicles"] <= 2
+
+
+def test_a_cells_interval_comes_from_its_vehicles_not_its_predictions():
+    vehicles = np.repeat(np.arange(10), 100)
+    alike = np.tile(np.arange(100) < 95, 10)  # every vehicle covered 95 %
+    assert ev.vehicle_interval(alike, vehicles) == pytest.approx((0.95, 0.95))
+    one_biased = np.ones(1000, bool)
+    one_biased[:100] = False  # one receiver's bias: that vehicle is missed all flight
+    lo, hi = ev.vehicle_interval(one_biased, vehicles)
+    assert lo < 0.85 and hi == 1.0  # 0.9 overall, but the draws without it reach 100 %
 
 
 def test_formula_26_is_the_mean_distance_over_the_path():

@@ -360,6 +360,25 @@ def test_reported_velocity_in_a_tight_slow_link_turn_is_checked_against_the_tang
         assert np.allclose(vel[-1, :2], rows[-1, [COL["ve_m_s"], COL["vn_m_s"]]])
 
 
+@pytest.mark.parametrize("reported, used", [("true", True), ("zero", False)])
+def test_kalman_filters_take_the_reported_velocity_on_a_1_hz_link_in_a_turn(reported, used):
+    """The Kalman baselines' check keeps at least MIN_FIT_ROWS rows (its 2 s held too few at
+    1 Hz, so the reported velocity was never used there) and checks against the tangent."""
+    from plugins.kalman import _RowVelocityCheck
+
+    w, r = 0.3, 25.0 / 0.3
+    check = _RowVelocityCheck()
+    taken = []
+    for ti in np.arange(0.0, 20.01, 1.0):
+        row = np.zeros(len(COL))
+        row[COL["t_s"]], row[COL["u_m"]] = ti, 60.0
+        row[COL["e_m"]], row[COL["n_m"]] = r * math.cos(w * ti), r * math.sin(w * ti)
+        if reported == "true":
+            row[COL["ve_m_s"]], row[COL["vn_m_s"]] = -r * w * math.sin(w * ti), r * w * math.cos(w * ti)
+        taken.append(check.push(row) is not None)
+    assert all(taken[6:]) if used else not any(taken)
+
+
 def test_fit_circle_recovers_centre_and_radius():
     a = np.linspace(0, 4, 50)
     pts = np.stack([3 + 20 * np.cos(a), -7 + 20 * np.sin(a)], axis=1)
