@@ -17,8 +17,8 @@ spread from the propagated covariance or the fit residuals).
 The filters are stateful: each keeps its estimate in ``self`` and consumes only the
 track rows it has not seen (``TrackCursor``); a track reset, rewind or a gap longer than
 ``max_gap_s`` restarts it. A measurement whose normalised innovation exceeds the gate is
-rejected (GPS glitch); after ``max_rejections`` in a row the filter restarts on the
-measurement. Every prediction at t uses rows up to t only.
+rejected (GPS glitch); when rejections in a row span more than ``max_coast_s`` the
+filter restarts on the measurement (``_Gate``). Every prediction at t uses rows up to t only.
 
 Pure numeric core first (transition and noise matrices, arc displacement), then the
 classes, like filterpy itself.
@@ -44,8 +44,11 @@ _REPAIRED = COL["repaired"]
 #: Margin for comparing UNIX times (float64 resolves ~2e-7 s at 1.7e9 s).
 TIME_EPS_S = 1e-5
 
-#: chi-square 99.9 % gates for 3 and 6 measured components.
-GATE_NIS = {3: 16.27, 6: 22.46}
+#: chi-square 99.9 % gate of a fix's three position components.
+GATE_NIS = 16.27
+#: Updates a filter takes ungated after it starts: its velocity is still unknown then, and
+#: on a slow link the first fixes lie further from it than the gate allows.
+SETTLE_UPDATES = 3
 
 
 # ------------------------------------------------------------------------- pure core
@@ -258,6 +261,41 @@ class _Noise:
         return x, p
 
 
+class _Gate:
+    """The glitch gate both kinds of filter share. A fix whose position lies beyond
+    ``GATE_NIS`` of the prediction is refused; when refusals in a row span more than
+    ``max_coast_s`` the filter restarts on the newest (a jump or a manoeuvre the model
+    cannot follow: coasting longer only drifts further). The reported velocity is not gated
+    (``_RowVelocityCheck`` has checked it against the positions): gated, it refused every
+    update of a turn on a 1 Hz link, where a second's turn moves the velocity far beyond the
+    process noise. The first ``SETTLE_UPDATES`` after a start are taken ungated."""
+
+    def __init__(self, max_coast_s: float):
+        self.max_coast_s = max_coast_s
+        self.refused_total = 0
+        self.start()
+
+    def start(self) -> None:
+        self.settling = SETTLE_UPDATES
+        self.refused_since = math.nan
+
+    def verdict(self, t: float, z: np.ndarray, h: np.ndarray, r: np.ndarray,
+                x: np.ndarray, p: np.ndarray) -> str:
+        """``"take"``, ``"refuse"`` or ``"restart"`` for the fix ``z`` at ``t``."""
+        if self.settling:
+            self.settling -= 1
+            return "take"
+        y = z[:3] - h[:3] @ x
+        s = h[:3] @ p @ h[:3].T + r[:3, :3]
+        if float(y @ np.linalg.solve(s, y)) <= GATE_NIS:
+            self.refused_since = math.nan
+            return "take"
+        self.refused_total += 1
+        if math.isnan(self.refused_since):
+            self.refused_since = t
+        return "restart" if t - self.refused_since > self.max_coast_s else "refuse"
+
+
 class _KalmanBase(_Noise):
     """Shared machinery of the single-model filters: cursor, gating, restart."""
 
@@ -266,17 +304,15 @@ class _KalmanBase(_Noise):
 
     def __init__(self, pos_std_m: float = 1.5, alt_std_m: float = 2.0, vel_std_m_s: float = 0.4,
                  q_h: float = 1.0, q_v: float = 0.3, max_gap_s: float = 3.0,
-                 max_rejections: int = 15, use_reported_velocity: bool = True):
+                 max_coast_s: float = 1.5, use_reported_velocity: bool = True):
         self.pos_std_m, self.alt_std_m, self.vel_std_m_s = pos_std_m, alt_std_m, vel_std_m_s
         self.q_h, self.q_v = q_h, q_v
-        self.max_rejections = max_rejections
         self.use_reported_velocity = use_reported_velocity
         self.cursor = TrackCursor(max_gap_s)
         self.vcheck = _RowVelocityCheck()
+        self.gate = _Gate(max_coast_s)
         self.kf: KalmanFilter | None = None
         self.t_filter = -math.inf
-        self.rejections = 0
-        self.rejected_total = 0
 
     # model hooks
     def transition(self, dt: float) -> np.ndarray:
@@ -290,7 +326,7 @@ class _KalmanBase(_Noise):
         kf.x, kf.P = self.initial(self.dim_x, row, v)
         self.kf = kf
         self.t_filter = float(row[0])
-        self.rejections = 0
+        self.gate.start()
 
     def _step(self, row: np.ndarray) -> None:
         v = self.vcheck.push(row) if self.use_reported_velocity else None
@@ -303,16 +339,11 @@ class _KalmanBase(_Noise):
             self.t_filter = float(row[0])
         z = row[_POS] if v is None else np.concatenate([row[_POS], v])
         h, r = self.measurement(self.dim_x, v is not None, bool(row[_REPAIRED] == 1.0))
-        y = z - h @ self.kf.x
-        s = h @ self.kf.P @ h.T + r
-        nis = float(y @ np.linalg.solve(s, y))
-        if nis > GATE_NIS[len(z)]:
-            self.rejections += 1
-            self.rejected_total += 1
-            if self.rejections > self.max_rejections:
+        verdict = self.gate.verdict(float(row[0]), z, h, r, self.kf.x, self.kf.P)
+        if verdict != "take":
+            if verdict == "restart":
                 self._start(row, v)
             return
-        self.rejections = 0
         self.kf.dim_z = len(z)
         self.kf.update(z, R=r, H=h)
 
@@ -464,18 +495,17 @@ class IMMPredictor(_Noise):
     def __init__(self, turn_rate_deg_s: float = 12.0, stay_probability: float = 0.95,
                  pos_std_m: float = 1.5, alt_std_m: float = 2.0, vel_std_m_s: float = 0.4,
                  q_cv: float = 0.5, q_ca: float = 0.5, q_ct: float = 0.5, max_gap_s: float = 3.0,
-                 max_rejections: int = 15, use_reported_velocity: bool = True):
+                 max_coast_s: float = 1.5, use_reported_velocity: bool = True):
         self.omega = math.radians(turn_rate_deg_s)
         self.stay = stay_probability
         self.pos_std_m, self.alt_std_m, self.vel_std_m_s = pos_std_m, alt_std_m, vel_std_m_s
         self.q = (q_cv, q_ca, q_ct, q_ct)
-        self.max_rejections = max_rejections
         self.use_reported_velocity = use_reported_velocity
         self.cursor = TrackCursor(max_gap_s)
         self.vcheck = _RowVelocityCheck()
+        self.gate = _Gate(max_coast_s)
         self.imm: IMMEstimator | None = None
         self.t_filter = -math.inf
-        self.rejections = 0
 
     def transitions(self, dt: float) -> list[np.ndarray]:
         return [cv9_transition(dt), ca_transition(dt),
@@ -504,7 +534,7 @@ class IMMPredictor(_Noise):
         m = np.full((4, 4), switch) + np.eye(4) * (self.stay - switch)
         self.imm = IMMEstimator(filters, np.array([0.4, 0.2, 0.2, 0.2]), m)
         self.t_filter = float(row[0])
-        self.rejections = 0
+        self.gate.start()
 
     def _step(self, row: np.ndarray) -> None:
         v = self.vcheck.push(row) if self.use_reported_velocity else None
@@ -519,14 +549,11 @@ class IMMPredictor(_Noise):
             self.t_filter = float(row[0])
         z = row[_POS] if v is None else np.concatenate([row[_POS], v])
         h, r = self.measurement(9, v is not None, bool(row[_REPAIRED] == 1.0))
-        y = z - h @ self.imm.x
-        s = h @ self.imm.P @ h.T + r
-        if float(y @ np.linalg.solve(s, y)) > GATE_NIS[len(z)]:
-            self.rejections += 1
-            if self.rejections > self.max_rejections:
+        verdict = self.gate.verdict(float(row[0]), z, h, r, self.imm.x, self.imm.P)
+        if verdict != "take":
+            if verdict == "restart":
                 self._start(row, v)
             return
-        self.rejections = 0
         for kf in self.imm.filters:
             kf.H, kf.R, kf.dim_z = h, r, len(z)
         self.imm.update(z)

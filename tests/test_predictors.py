@@ -379,6 +379,26 @@ def test_kalman_filters_take_the_reported_velocity_on_a_1_hz_link_in_a_turn(repo
     assert all(taken[6:]) if used else not any(taken)
 
 
+@pytest.mark.parametrize("hz, glitch", [(1.0, False), (10.0, True)])
+def test_kalman_gate_takes_a_turn_on_a_slow_link_and_refuses_a_glitch(hz, glitch):
+    """The gate tests a fix's position only: gated with the reported velocity too, every
+    update of a 1 Hz turn was refused (a second's turn moves the velocity beyond the process
+    noise) and the filter coasted straight. A 60 m position glitch is still refused."""
+    w, r = 0.3, 25.0 / 0.3
+    kf, track = KalmanCVPredictor(), Track(1024)
+    times = np.arange(0.0, 60.01, 1.0 / hz)
+    for i, ti in enumerate(times):
+        row = np.zeros(len(COL))
+        row[COL["t_s"]], row[COL["u_m"]] = ti, 60.0
+        row[COL["e_m"]], row[COL["n_m"]] = r * math.cos(w * ti), r * math.sin(w * ti)
+        row[COL["ve_m_s"]], row[COL["vn_m_s"]] = -25.0 * math.sin(w * ti), 25.0 * math.cos(w * ti)
+        if glitch and i == len(times) // 2:
+            row[COL["e_m"]] += 60.0
+        track.append(row)
+        kf.predict(track, "turn", HORIZONS)
+    assert kf.gate.refused_total == (1 if glitch else 0)
+
+
 def test_fit_circle_recovers_centre_and_radius():
     a = np.linspace(0, 4, 50)
     pts = np.stack([3 + 20 * np.cos(a), -7 + 20 * np.sin(a)], axis=1)
