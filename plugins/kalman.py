@@ -18,7 +18,8 @@ The filters are stateful: each keeps its estimate in ``self`` and consumes only 
 track rows it has not seen (``TrackCursor``); a track reset, rewind or a gap longer than
 ``max_gap_s`` restarts it. A measurement whose normalised innovation exceeds the gate is
 rejected (GPS glitch); when rejections in a row span more than ``max_coast_s`` the
-filter restarts on the measurement (``_Gate``). Every prediction at t uses rows up to t only.
+filter restarts on the measurement (``_Gate``). Every prediction at t uses rows up to t
+only.
 
 Pure numeric core first (transition and noise matrices, arc displacement), then the
 classes, like filterpy itself.
@@ -34,8 +35,8 @@ from filterpy.kalman import IMMEstimator, KalmanFilter
 from monitor.protocols import PredictedPath
 from monitor.track import COL, Track
 from monitor.jit import compiled
-from plugins.kinematics import (COURSE_MIN_SPEED_M_S, MAX_TURN_RATE_DEG_S, MIN_FIT_ROWS, fitted_velocity,
-                                robust_poly_fit, velocity_consistent)
+from plugins.kinematics import (COURSE_MIN_SPEED_M_S, MAX_TURN_RATE_DEG_S, MIN_FIT_ROWS,
+                                fitted_velocity, robust_poly_fit, velocity_consistent)
 
 _VEL = slice(COL["ve_m_s"], COL["vu_m_s"] + 1)
 _POS = slice(COL["e_m"], COL["u_m"] + 1)
