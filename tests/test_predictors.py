@@ -338,6 +338,18 @@ def test_a_1_hz_track_stretches_the_window_and_keeps_the_reported_velocity():
     assert k.speed_h == pytest.approx(10.3)
 
 
+def loiter_row(t: float, reported: bool = True, speed: float = 25.0, w: float = 0.3) -> np.ndarray:
+    """A row of a fixed-wing loitering at ``speed`` m/s and ``w`` rad/s, 60 m up (its true
+    velocity reported, or zero)."""
+    r = speed / w
+    row = np.zeros(len(COL))
+    row[COL["t_s"]], row[COL["u_m"]] = t, 60.0
+    row[COL["e_m"]], row[COL["n_m"]] = r * math.cos(w * t), r * math.sin(w * t)
+    if reported:
+        row[COL["ve_m_s"]], row[COL["vn_m_s"]] = -speed * math.sin(w * t), speed * math.cos(w * t)
+    return row
+
+
 @pytest.mark.parametrize("reported, used", [("true", True), ("zero", False)])
 def test_reported_velocity_in_a_tight_slow_link_turn_is_checked_against_the_tangent(reported, used):
     """A fixed-wing loitering at 25 m/s, 0.3 rad/s, at 4 Hz: over a 2.75 s window a line
@@ -346,37 +358,22 @@ def test_reported_velocity_in_a_tight_slow_link_turn_is_checked_against_the_tang
     still refused."""
     from plugins.kinematics import track_velocities
 
-    w, r = 0.3, 25.0 / 0.3
-    t = np.arange(0.0, 10.01, 0.25)
-    a = w * t
-    rows = np.zeros((len(t), len(COL)))
-    rows[:, COL["t_s"]], rows[:, COL["u_m"]] = t, 60.0
-    rows[:, COL["e_m"]], rows[:, COL["n_m"]] = r * np.cos(a), r * np.sin(a)
-    if reported == "true":
-        rows[:, COL["ve_m_s"]], rows[:, COL["vn_m_s"]] = -r * w * np.sin(a), r * w * np.cos(a)
+    rows = np.array([loiter_row(t, reported == "true") for t in np.arange(0.0, 10.01, 0.25)])
     vel, was_used = track_velocities(rows[-12:], True)
     assert was_used == used
     if used:
         assert np.allclose(vel[-1, :2], rows[-1, [COL["ve_m_s"], COL["vn_m_s"]]])
 
 
-@pytest.mark.parametrize("reported, used", [("true", True), ("zero", False)])
-def test_kalman_filters_take_the_reported_velocity_on_a_1_hz_link_in_a_turn(reported, used):
+@pytest.mark.parametrize("reported", [True, False], ids=["true", "zero"])
+def test_kalman_filters_take_the_reported_velocity_on_a_1_hz_link_in_a_turn(reported):
     """The Kalman baselines' check keeps at least MIN_FIT_ROWS rows (its 2 s held too few at
     1 Hz, so the reported velocity was never used there) and checks against the tangent."""
     from plugins.kalman import _RowVelocityCheck
 
-    w, r = 0.3, 25.0 / 0.3
     check = _RowVelocityCheck()
-    taken = []
-    for ti in np.arange(0.0, 20.01, 1.0):
-        row = np.zeros(len(COL))
-        row[COL["t_s"]], row[COL["u_m"]] = ti, 60.0
-        row[COL["e_m"]], row[COL["n_m"]] = r * math.cos(w * ti), r * math.sin(w * ti)
-        if reported == "true":
-            row[COL["ve_m_s"]], row[COL["vn_m_s"]] = -r * w * math.sin(w * ti), r * w * math.cos(w * ti)
-        taken.append(check.push(row) is not None)
-    assert all(taken[6:]) if used else not any(taken)
+    taken = [check.push(loiter_row(t, reported)) is not None for t in np.arange(0.0, 20.01, 1.0)]
+    assert all(taken[6:]) if reported else not any(taken)
 
 
 @pytest.mark.parametrize("hz, glitch", [(1.0, False), (10.0, True)])
@@ -384,14 +381,10 @@ def test_kalman_gate_takes_a_turn_on_a_slow_link_and_refuses_a_glitch(hz, glitch
     """The gate tests a fix's position only: gated with the reported velocity too, every
     update of a 1 Hz turn was refused (a second's turn moves the velocity beyond the process
     noise) and the filter coasted straight. A 60 m position glitch is still refused."""
-    w, r = 0.3, 25.0 / 0.3
     kf, track = KalmanCVPredictor(), Track(1024)
     times = np.arange(0.0, 60.01, 1.0 / hz)
     for i, ti in enumerate(times):
-        row = np.zeros(len(COL))
-        row[COL["t_s"]], row[COL["u_m"]] = ti, 60.0
-        row[COL["e_m"]], row[COL["n_m"]] = r * math.cos(w * ti), r * math.sin(w * ti)
-        row[COL["ve_m_s"]], row[COL["vn_m_s"]] = -25.0 * math.sin(w * ti), 25.0 * math.cos(w * ti)
+        row = loiter_row(ti)
         if glitch and i == len(times) // 2:
             row[COL["e_m"]] += 60.0
         track.append(row)
