@@ -36,7 +36,8 @@ from monitor.protocols import PredictedPath
 from monitor.track import COL, Track
 from monitor.jit import compiled
 from plugins.kinematics import (COURSE_MIN_SPEED_M_S, MAX_TURN_RATE_DEG_S, MIN_FIT_ROWS,
-                                fitted_velocity, robust_poly_fit, velocity_consistent)
+                                fitted_velocity, robust_poly_fit, tangent_velocity,
+                                velocity_consistent)
 
 _VEL = slice(COL["ve_m_s"], COL["vu_m_s"] + 1)
 _POS = slice(COL["e_m"], COL["u_m"] + 1)
@@ -223,7 +224,7 @@ class _RowVelocityCheck:
         if recent.sum() >= 4:
             v_fit = fitted_velocity(times[recent], pos[recent])[0]
         else:
-            v_fit = robust_poly_fit(times - t, pos, 2, 3.0, 2)[0][:, 1].copy()
+            v_fit = tangent_velocity(times, pos)
         return v_rep.copy() if velocity_consistent(v_rep, v_fit) else None
 
 

@@ -328,10 +328,17 @@ def track_velocities(rows, use_reported_velocity=True):
         return velocities_against(rows, None)
     first = max(n - CHECK_ROWS, 0)
     t, pos = rows[first:, 0], rows[first:, 1:4]
-    if n - first >= 5:  # the end slope of a quadratic: a line's is the chord's, off in a turn
-        coef, _, _ = robust_poly_fit(t - t[-1], pos, 2, 3.0, 2)
-        return velocities_against(rows, coef[:, 1].copy())
+    if n - first >= 5:
+        return velocities_against(rows, tangent_velocity(t, pos))
     return velocities_against(rows, fitted_velocity(t, pos)[0])
+
+
+@compiled
+def tangent_velocity(t, pos):
+    """The velocity at the newest of (N >= 5, 3) positions: the end slope of a robust
+    quadratic through them (a line's slope is the chord's, off in a turn)."""
+    coef, _, _ = robust_poly_fit(t - t[-1], pos, 2, 3.0, 2)
+    return coef[:, 1].copy()
 
 
 @compiled
