@@ -239,6 +239,23 @@ def test_online_factor_reaches_the_probability_on_a_vehicle_the_table_does_not_f
     assert np.all(env.factors(track) > 1.5)
 
 
+def test_each_pending_prediction_is_checked_once_per_horizon_when_its_time_comes():
+    """After n updates at 0.1 s, more than the ring of pending predictions holds, the
+    horizon of h s has been checked exactly once for every prediction h s old or older."""
+    env = Envelope("none", 0.95)
+    track = Track(400)
+    hs = np.array([0.5, 1.0, 3.0, 7.5])
+    n = 300
+    for i in range(n):
+        row = np.full(len(COLUMNS), np.nan)
+        row[0], row[1:4], row[-1] = i * 0.1, 0.0, 0.0
+        track.append(row)
+        env.radii(PredictedPath(hs, np.zeros((4, 3)), np.ones(4)), "level", track)
+    st = env._states[track]
+    due = sum(max(0, n - round(h / 0.1)) for h in hs)  # the newest update checks before it issues
+    assert st.checked == due and st.misses == 0
+
+
 def test_a_track_reset_forgets_pending_predictions_but_keeps_the_factor():
     env = Envelope("none", 0.9)
     track = _track_at(100.0, [0, 0, 0])
