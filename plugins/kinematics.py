@@ -335,7 +335,7 @@ def track_velocities(rows, use_reported_velocity=True):
 
 @compiled
 def tangent_velocity(t, pos):
-    """The velocity at the newest of (N >= 5, 3) positions: the end slope of a robust
+    """The velocity at the newest of (N >= 4, 3) positions: the end slope of a robust
     quadratic through them (a line's slope is the chord's, off in a turn)."""
     coef, _, _ = robust_poly_fit(t - t[-1], pos, 2, 3.0, 2)
     return coef[:, 1].copy()
