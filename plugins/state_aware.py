@@ -14,9 +14,10 @@ The recognised state chooses the models' parameters and weights them:
   arc), ``ct_fade`` (the turn rate fading with time constant ``fade_s``: a turn that
   will end), ``orbit`` (for an orbit in progress: a circle fitted to the positions of the
   current turning episode once it has turned more than ``orbit_min_turn_deg``, travelled
-  at the ground speed the wind gives each course, fitted over the orbit so far;
-  otherwise the same as ``ct``), and ``ct_rest`` / ``orbit_rest``: the same turn or
-  orbit ended after the turn still expected to come given what has been turned so far
+  at the ground speed the wind gives each course, fitted over the orbit so far, and only
+  while the vehicle is on that circle now, ``ORBIT_MAX_OFFSET_M``; otherwise the same as
+  ``ct``), and ``ct_rest`` / ``orbit_rest``: the same turn or orbit ended after the turn
+  still expected to come given what has been turned so far
   (a fading turn rate whose integral is that angle; the orbit left along its tangent).
   The expected remaining turn is a table learnt from the total turns of the training
   flights' turn and circle manoeuvres (``remaining_table``); the recognised state picks
@@ -118,6 +119,12 @@ QUICK_FADE_S = 1.0
 #: Time constant (s) with which the turn rate of now goes where its rate of change points: a
 #: bank's response to the autopilot (0.3–0.9 s in the simulator's airframes).
 TREND_TAU_S = 0.8
+#: How far (m) the newest position may lie off the circle fitted to the turning episode
+#: for the orbit to be the one the vehicle flies. An episode that began with the capture of
+#: an orbit (a tighter turn onto the circle, as a multicopter flying to a loiter point does)
+#: fits a circle of the wrong centre and radius within ``max_resid_m``, and the orbit then
+#: starts metres off the vehicle; on the training flights 98 % of the accepted fits pass.
+ORBIT_MAX_OFFSET_M = 2.0
 #: Longest time (s) ``cv_accel`` keeps speeding up at the measured rate.
 ACCEL_HOLD_S = 2.0
 #: Spread coefficients when no trained table is shipped: an RMS error growing with the
@@ -249,11 +256,13 @@ def speed_by_course(speeds, courses):
 
 
 @compiled
-def _orbit(rows, p0_h, speed_h, omega, taus, span_s, max_resid_m, step_s, exit_after_rad):
+def _orbit(rows, p0_h, speed_h, omega, taus, span_s, max_resid_m, max_offset_m, step_s, exit_after_rad):
     """``orbit_path``'s arithmetic on the episode's rows: (found, orbit, leave)."""
     empty = np.zeros((0, 2))
     centre, radius, resid = fit_circle(rows[:, 1:3])
     if not (5.0 < radius < 400.0) or resid > max_resid_m:
+        return False, empty, empty
+    if abs(math.hypot(p0_h[0] - centre[0], p0_h[1] - centre[1]) - radius) > max_offset_m:
         return False, empty, empty
     sense = 1.0 if omega > 0 else -1.0
     phi = math.atan2(p0_h[1] - centre[1], p0_h[0] - centre[0])
@@ -302,16 +311,19 @@ def _orbit(rows, p0_h, speed_h, omega, taus, span_s, max_resid_m, step_s, exit_a
 
 def orbit_path(track: Track, k: Kinematics, taus: np.ndarray, min_turn_rad: float,
                max_resid_m: float = 3.0, step_s: float = 0.25,
-               exit_after_rad: float = math.inf, omega: float | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+               exit_after_rad: float = math.inf, omega: float | None = None,
+               max_offset_m: float = ORBIT_MAX_OFFSET_M) -> tuple[np.ndarray, np.ndarray] | None:
     """(H, 2) positions along a circle fitted to the current turning episode, or None.
 
     Used once the vehicle has turned more than ``min_turn_rad`` in one sense: the
     positions of the last ``min(|turned|, 2π)/|ω|`` seconds are fitted by a circle (the
-    orbit's fixed ground centre and radius), the ground speed is fitted as a function of
-    the course (``speed_by_course``: the wind makes it vary around the orbit, and with it
-    the angular rate), and the vehicle is moved along the circle at that speed, anchored
-    to its current speed. Returns the orbit (H, 2) and the same orbit left along its
-    tangent (straight, at the speed of the exit point) after ``exit_after_rad`` more turn.
+    orbit's fixed ground centre and radius; refused when their RMS residual exceeds
+    ``max_resid_m`` or the newest position lies more than ``max_offset_m`` off the circle),
+    the ground speed is fitted as a function of the course (``speed_by_course``: the wind
+    makes it vary around the orbit, and with it the angular rate), and the vehicle is moved
+    along the circle at that speed, anchored to its current speed. Returns the orbit (H, 2)
+    and the same orbit left along its tangent (straight, at the speed of the exit point)
+    after ``exit_after_rad`` more turn.
     ``omega`` overrides ``k.omega`` (the shrunk rate of ``effective_omega``).
     """
     omega = k.omega if omega is None else omega
@@ -321,8 +333,8 @@ def orbit_path(track: Track, k: Kinematics, taus: np.ndarray, min_turn_rad: floa
     rows = track.tail(min(span_s, 60.0))
     if len(rows) < 8:
         return None
-    found, orbit, leave = _orbit(rows, k.p0[0:2], k.speed_h, omega, taus, span_s, max_resid_m, step_s,
-                                 exit_after_rad)
+    found, orbit, leave = _orbit(rows, k.p0[0:2], k.speed_h, omega, taus, span_s, max_resid_m, max_offset_m,
+                                 step_s, exit_after_rad)
     return (orbit, leave) if found else None
 
 

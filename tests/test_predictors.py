@@ -18,7 +18,7 @@ from plugins.kalman import (CoordinatedTurnPredictor, IMMPredictor, KalmanCAPred
                             KalmanCVPredictor, TrackCursor, arc_displacements, cv_transition,
                             propagate)
 from plugins.kinematics import estimate_kinematics
-from plugins.state_aware import StateAwarePredictor, fit_circle
+from plugins.state_aware import StateAwarePredictor, fit_circle, orbit_path
 
 HORIZONS = np.arange(0.5, 10.01, 0.5)
 T0 = 1_700_000_000.0
@@ -397,6 +397,52 @@ def test_fit_circle_recovers_centre_and_radius():
     pts = np.stack([3 + 20 * np.cos(a), -7 + 20 * np.sin(a)], axis=1)
     centre, radius, resid = fit_circle(pts)
     assert np.allclose(centre, [3, -7]) and radius == pytest.approx(20) and resid < 1e-9
+
+
+def captured_orbit(t: np.ndarray, v: float = 9.0, r_turn: float = 25.0, r_orbit: float = 40.0) -> np.ndarray:
+    """North for 5 s, a right turn of 25 m radius through 120°, then a right orbit of 40 m
+    whose circle it joins on the tangent: how a multicopter flying to a loiter point enters
+    it. Positions (N, 3)."""
+    t1, turn = 5.0, math.radians(120.0)
+    t2 = t1 + turn * r_turn / v
+    c1 = np.array([r_turn, v * t1])
+    a2 = math.pi - turn
+    c2 = c1 + (r_orbit - r_turn) * np.array([-math.cos(a2), -math.sin(a2)])
+    pos = np.full((len(t), 3), 60.0)
+    for i, ti in enumerate(t):
+        if ti < t1:
+            pos[i, :2] = 0.0, v * ti
+        elif ti < t2:
+            a = math.pi - (ti - t1) * v / r_turn
+            pos[i, :2] = c1 + r_turn * np.array([math.cos(a), math.sin(a)])
+        else:
+            a = a2 - (ti - t2) * v / r_orbit
+            pos[i, :2] = c2 + r_orbit * np.array([math.cos(a), math.sin(a)])
+    return pos
+
+
+@pytest.mark.parametrize("seconds", [18.0, 20.0])
+def test_an_orbit_is_not_fitted_across_the_turn_that_captured_it(seconds):
+    t = np.arange(0.0, seconds + 1e-9, 0.1)
+    pos = captured_orbit(t)
+    vel = np.gradient(pos, 0.1, axis=0)
+    track = Track(600)
+    for i in range(len(t)):
+        row = np.full(len(COLUMNS), np.nan)
+        row[0], row[1:4], row[4:7], row[-1] = T0 + t[i], pos[i], vel[i], 0.0
+        track.append(row)
+    k = estimate_kinematics(track, 4.0)
+    assert abs(k.turned) > math.radians(200)
+    truth_3s = captured_orbit(np.array([seconds + 3.0]))[0, :2]
+    # Fitted over the capture as well, the circle's centre and radius are wrong, and the
+    # orbit starts metres off the vehicle.
+    unchecked = orbit_path(track, k, HORIZONS, math.radians(200), max_offset_m=math.inf)
+    assert unchecked is not None and np.linalg.norm(unchecked[0][5] - truth_3s) > 10.0
+    assert orbit_path(track, k, HORIZONS, math.radians(200)) is None
+    circle = make_track("circle")
+    orbit = orbit_path(circle, estimate_kinematics(circle, 4.0), HORIZONS, math.radians(200))
+    assert orbit is not None
+    assert np.linalg.norm(orbit[0][5] - truth_after("circle", circle, HORIZONS)[5, :2]) < 0.5
 
 
 # ------------------------------------------------------------------------ BP network
