@@ -38,6 +38,8 @@ def motion(kind: str, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         pos = np.stack([r * np.cos(a), r * np.sin(a), np.full_like(a, 60.0)], axis=1)
         vel = np.stack([-r * w * np.sin(a), r * w * np.cos(a), np.zeros_like(a)], axis=1)
         return pos, vel
+    if kind == "capture":
+        return captured_orbit(t)
     raise ValueError(kind)
 
 
@@ -399,41 +401,34 @@ def test_fit_circle_recovers_centre_and_radius():
     assert np.allclose(centre, [3, -7]) and radius == pytest.approx(20) and resid < 1e-9
 
 
-def captured_orbit(t: np.ndarray, v: float = 9.0, r_turn: float = 25.0, r_orbit: float = 40.0) -> np.ndarray:
+def captured_orbit(t: np.ndarray, v: float = 9.0, r_turn: float = 25.0,
+                   r_orbit: float = 40.0) -> tuple[np.ndarray, np.ndarray]:
     """North for 5 s, a right turn of 25 m radius through 120°, then a right orbit of 40 m
     whose circle it joins on the tangent: how a multicopter flying to a loiter point enters
-    it. Positions (N, 3)."""
+    it. Positions and velocities (N, 3)."""
     t1, turn = 5.0, math.radians(120.0)
     t2 = t1 + turn * r_turn / v
     c1 = np.array([r_turn, v * t1])
     a2 = math.pi - turn
     c2 = c1 + (r_orbit - r_turn) * np.array([-math.cos(a2), -math.sin(a2)])
-    pos = np.full((len(t), 3), 60.0)
+    pos, vel = np.full((len(t), 3), 60.0), np.zeros((len(t), 3))
     for i, ti in enumerate(t):
         if ti < t1:
-            pos[i, :2] = 0.0, v * ti
-        elif ti < t2:
-            a = math.pi - (ti - t1) * v / r_turn
-            pos[i, :2] = c1 + r_turn * np.array([math.cos(a), math.sin(a)])
-        else:
-            a = a2 - (ti - t2) * v / r_orbit
-            pos[i, :2] = c2 + r_orbit * np.array([math.cos(a), math.sin(a)])
-    return pos
+            pos[i, :2], vel[i, :2] = (0.0, v * ti), (0.0, v)
+            continue
+        centre, r, a = ((c1, r_turn, math.pi - (ti - t1) * v / r_turn) if ti < t2
+                        else (c2, r_orbit, a2 - (ti - t2) * v / r_orbit))
+        pos[i, :2] = centre + r * np.array([math.cos(a), math.sin(a)])
+        vel[i, :2] = v * math.sin(a), -v * math.cos(a)  # clockwise
+    return pos, vel
 
 
 @pytest.mark.parametrize("seconds", [18.0, 20.0])
 def test_an_orbit_is_not_fitted_across_the_turn_that_captured_it(seconds):
-    t = np.arange(0.0, seconds + 1e-9, 0.1)
-    pos = captured_orbit(t)
-    vel = np.gradient(pos, 0.1, axis=0)
-    track = Track(600)
-    for i in range(len(t)):
-        row = np.full(len(COLUMNS), np.nan)
-        row[0], row[1:4], row[4:7], row[-1] = T0 + t[i], pos[i], vel[i], 0.0
-        track.append(row)
+    track = make_track("capture", seconds=seconds)
     k = estimate_kinematics(track, 4.0)
     assert abs(k.turned) > math.radians(200)
-    truth_3s = captured_orbit(np.array([seconds + 3.0]))[0, :2]
+    truth_3s = truth_after("capture", track, HORIZONS)[5, :2]
     # Fitted over the capture as well, the circle's centre and radius are wrong, and the
     # orbit starts metres off the vehicle.
     unchecked = orbit_path(track, k, HORIZONS, math.radians(200), max_offset_m=math.inf)
