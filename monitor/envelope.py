@@ -39,7 +39,10 @@ position error (``GNSS_SIGMA_M``; 4.0 m at 95 %): the receiver's own bias is inv
 the telemetry, varies from vehicle to vehicle and day to day, and dominates the error of
 the first second or two, so a table learnt on some receivers must not be trusted below it.
 Positions that are not a GNSS receiver's (a motion-capture track) set their own floor
-(``gnss_sigma_m``, from the log source's ``position_sigma_m``).
+(``gnss_sigma_m``, from the log source's ``position_sigma_m``). Nor is the radius of a
+hovering vehicle smaller than the distance it can cover if it leaves at once
+(``departure_reach_m``): when a multicopter sets off from a waypoint is its mission's
+secret, and a tube that stays where it hovers misses it by the time it is under way.
 
 ``sigma_m`` is read as a radial RMS spread in metres, ``sqrt(E|error|²)`` (the combination
 of formula (17)). Unknown predictor or no table: ``Envelope.calibrated`` is False and ``q_p``
@@ -92,6 +95,18 @@ UNBIASED_F_BOUNDS = (0.1, 6.0)
 UNBIASED_SIGMA_M = 0.1
 #: The online factor's step ``gamma`` is per this much flight time.
 ACI_TIME_UNIT_S = 0.1
+#: A vehicle that covered less than this (m/s, horizontally) over the newest second hovers,
+#: and may leave at any moment (``departure_reach_m``).
+HOVER_SPEED_M_S = 1.0
+#: How far back (s) a hovering vehicle's own flight tells the speed and acceleration it
+#: would leave with. One that flew slower than ``DEPARTURE_MIN_SPEED_M_S`` all that time
+#: is parked (landed, or holding for longer than a waypoint's stop), and gets no allowance.
+DEPARTURE_MEMORY_S = 30.0
+DEPARTURE_MIN_SPEED_M_S = 2.0
+#: Bounds (m/s²) of the acceleration a departure is allowed. The lower one is the autopilots'
+#: own default for waypoint flight (ArduCopter ``WPNAV_ACCEL`` 2.5, PX4 ``MPC_ACC_HOR`` 3):
+#: a vehicle that braked gently into its stop may still leave it at that.
+DEPARTURE_ACCEL_M_S2 = (2.5, 5.0)
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -191,6 +206,38 @@ def leverage_interval_radius(residual_std: float | np.ndarray, design: np.ndarra
 def combine_axes(r_axes: np.ndarray) -> np.ndarray:
     """Formula (17): ``r = sqrt(r_x² + r_y² + r_z²)`` over the last axis."""
     return np.sqrt(np.sum(np.square(r_axes), axis=-1))
+
+
+def departure_reach_m(t: np.ndarray, e: np.ndarray, n: np.ndarray,
+                      horizons_s: np.ndarray) -> np.ndarray | None:
+    """How far (m) a hovering vehicle can be from where it hovers at each horizon, or None.
+
+    A multicopter stopped at a waypoint leaves it when its mission says, which no telemetry
+    tells in advance: every predictor keeps it in place, and a radius learnt mostly from
+    flight in motion does not reach where it is a few seconds after it set off. So while the
+    vehicle hovers (under ``HOVER_SPEED_M_S`` over the newest second of ``t``, ``e``, ``n``,
+    the track's times and east/north positions), the radius is at least the distance it
+    covers from rest at acceleration ``a`` up to speed ``v``: ``a·h²/2``, then
+    ``v·h − v²/(2a)``. ``v`` is the fastest it flew and ``a`` the fastest it changed speed
+    in a second (within ``DEPARTURE_ACCEL_M_S2``) in the last ``DEPARTURE_MEMORY_S``, speeds
+    taken over 1 s of positions on a 0.5 s grid. None when it does not hover, or is parked.
+    """
+    if len(t) < 3 or t[-1] - t[0] < 3.0:
+        return None
+    t_now = t[-1]
+    back = t_now - 1.0
+    if math.hypot(e[-1] - np.interp(back, t, e), n[-1] - np.interp(back, t, n)) >= HOVER_SPEED_M_S:
+        return None
+    grid = t_now - 0.5 * np.arange(int(min(DEPARTURE_MEMORY_S, t_now - t[0]) / 0.5), -1, -1)
+    ge, gn = np.interp(grid, t, e), np.interp(grid, t, n)
+    speed = np.hypot(ge[2:] - ge[:-2], gn[2:] - gn[:-2])  # over 1 s
+    v = float(speed.max())
+    if v < DEPARTURE_MIN_SPEED_M_S:
+        return None
+    accel = float(np.abs(speed[2:] - speed[:-2]).max()) if len(speed) > 2 else 0.0
+    a = min(max(accel, DEPARTURE_ACCEL_M_S2[0]), DEPARTURE_ACCEL_M_S2[1])
+    h = np.asarray(horizons_s, dtype=float)
+    return np.where(h < v / a, 0.5 * a * h * h, v * h - v * v / (2.0 * a))
 
 
 # -------------------------------------------------------------------------- calibration
@@ -427,7 +474,7 @@ class Envelope:
                  table: CalibrationTable | None = None, source: str = "",
                  online: bool = True, aci_gamma: float | None = None,
                  f_bounds: tuple[float, float] = (1.0, 6.0),
-                 gnss_sigma_m: float = GNSS_SIGMA_M):
+                 gnss_sigma_m: float = GNSS_SIGMA_M, departures: bool = True):
         if not 0.5 <= probability < 1.0:
             raise ValueError(f"probability must be in [0.5, 1), got {probability}")
         self.predictor_name = predictor_name
@@ -440,6 +487,7 @@ class Envelope:
         self.log_f_bounds = (math.log(f_bounds[0]), math.log(f_bounds[1]))
         self._fallback_q = math.sqrt(-math.log(1.0 - self.probability))
         self.min_radius_m = self._fallback_q * max(gnss_sigma_m, 0.0)
+        self.departures = departures
         self._states: "weakref.WeakKeyDictionary[Track, _OnlineState]" = weakref.WeakKeyDictionary()
 
     @classmethod
@@ -471,11 +519,16 @@ class Envelope:
         else:
             q = np.full(len(h), self._fallback_q)
         base = np.maximum(q * sigma, self.min_radius_m)
-        if not self.online or len(track) == 0:
+        if len(track) == 0:
             return base
+        reach = departure_reach_m(track.t, track.pos[:, 0], track.pos[:, 1], h) if self.departures else None
+        if not self.online:
+            return base if reach is None else np.maximum(base, reach)
         st = self._online_state(track, h)
         self._check_matured(st, track)
         r = base * np.exp(st.log_f)
+        if reach is not None:
+            r = np.maximum(r, reach)
         self._remember(st, track, path, r)
         return r
 

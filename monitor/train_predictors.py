@@ -26,7 +26,7 @@ and the flights cycle through the link rates ``--rates`` (the test flights' 10, 
    never touched here.
 
 The shipped files are the output of ``uavmon train predictors`` with its defaults (20
-fitting + 15 calibration flights of 2 vehicles x 300 s, seed 100; about 6½ minutes here,
+fitting + 15 calibration flights of 2 vehicles x 300 s, seed 100; about 4 minutes here,
 deterministic); the command and seed are recorded in the JSON headers.
 """
 

@@ -12,6 +12,7 @@ import numpy as np
 
 from monitor.protocols import PredictedPath
 from monitor.track import Track
+from plugins.kinematics import velocity_consistent
 
 
 def position_velocity(track: Track, fit_window_s: float = 2.0) -> tuple[np.ndarray, np.ndarray, float]:
@@ -31,14 +32,13 @@ def position_velocity(track: Track, fit_window_s: float = 2.0) -> tuple[np.ndarr
 
 
 def reported_velocity(track: Track, v_fit: np.ndarray, tolerance_m_s: float = 2.0) -> np.ndarray:
-    """The vehicle's reported velocity when it agrees with its positions, else ``v_fit``.
+    """The vehicle's reported velocity when it agrees with its positions
+    (``kinematics.velocity_consistent``), else ``v_fit``.
 
     Some autopilots and simulators leave GLOBAL_POSITION_INT's velocity at zero or stale.
     """
     v_rep = track.vel[-1]
-    if np.all(np.isfinite(v_rep)) and np.linalg.norm(v_rep - v_fit) <= tolerance_m_s + 0.25 * np.linalg.norm(v_fit):
-        return v_rep.copy()
-    return v_fit
+    return v_rep.copy() if velocity_consistent(v_rep, v_fit, tolerance_m_s) else v_fit
 
 
 class ConstantVelocityPredictor:

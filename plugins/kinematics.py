@@ -49,6 +49,11 @@ PRECISE_ARC_WINDOW_S = 0.6
 #: noise swamps the course; precise positions define it down to a slow indoor drone's.
 COURSE_MIN_SPEED_M_S = 1.0
 PRECISE_MIN_SPEED_M_S = 0.3
+#: A reported velocity of exactly zero (GLOBAL_POSITION_INT's cm/s, on all three axes) while
+#: the positions move faster than this (m/s) is an autopilot that leaves the field unfilled,
+#: not a hover. The tolerance of ``velocity_consistent`` alone accepted it below 2.7 m/s, so
+#: such a vehicle setting off from a hover, or climbing straight up, was predicted to stay.
+ZERO_REPORT_MAX_SPEED_M_S = 0.5
 
 
 @dataclass
@@ -276,14 +281,20 @@ def fitted_velocity(t, pos):
 
 @compiled
 def velocity_consistent(v_rep, v_fit, tolerance_m_s=2.0):
-    """Whether a reported velocity agrees with the positions (same rule as the CV baseline)."""
+    """Whether a reported velocity agrees with the positions' ``v_fit``: within
+    ``tolerance_m_s`` plus a quarter of the speed, and not exactly zero while they move
+    (``ZERO_REPORT_MAX_SPEED_M_S``)."""
     d2 = 0.0
     f2 = 0.0
+    zero = True
     for c in range(3):
         if not math.isfinite(v_rep[c]):
             return False
         d2 += (v_rep[c] - v_fit[c]) ** 2
         f2 += v_fit[c] ** 2
+        zero = zero and v_rep[c] == 0.0
+    if zero and f2 > ZERO_REPORT_MAX_SPEED_M_S ** 2:
+        return False
     return math.sqrt(d2) <= tolerance_m_s + 0.25 * math.sqrt(f2)
 
 

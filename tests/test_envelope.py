@@ -300,3 +300,58 @@ def test_only_unbiased_positions_let_the_online_factor_narrow_the_radius(unbiase
         assert np.all(env.factors(track) < 0.7) and np.all(cover < 0.975), cover
     else:
         assert np.all(env.factors(track) == 1.0) and np.all(cover > 0.995), cover
+
+
+def _stop_and_go(speed: float, accel: float, hover_s: float, dt: float = 0.1):
+    """East positions of a vehicle cruising at ``speed``, braking at ``accel`` to a hover of
+    ``hover_s`` and leaving the same way: (times, east, index of the hover's last row)."""
+    v, e, ts, es = speed, 0.0, [], []
+    t, phase, hovered = 0.0, "cruise", 0.0
+    while t < 60.0:
+        ts.append(t)
+        es.append(e)
+        if phase == "cruise" and t >= 20.0:
+            phase = "brake"
+        if phase == "brake":
+            v = max(v - accel * dt, 0.0)
+            phase = "hover" if v == 0.0 else phase
+        elif phase == "hover":
+            hovered += dt
+            phase = "leave" if hovered >= hover_s else phase
+            last_hover = len(ts) - 1
+        elif phase == "leave":
+            v = min(v + accel * dt, speed)
+        e += v * dt
+        t += dt
+    return np.array(ts), np.array(es), last_hover
+
+
+def test_a_hovering_vehicle_is_allowed_to_leave_at_the_speed_and_acceleration_it_flew_with():
+    """A multicopter stopped at a waypoint sets off when its mission says: its radii reach
+    where it is by each horizon after leaving at once, and a vehicle that never moved, or
+    is on its way, gets no such allowance."""
+    t, e, i = _stop_and_go(speed=8.0, accel=2.5, hover_s=4.0)
+    hs = np.array([1.0, 3.0, 5.0, 10.0])
+    zeros = np.zeros_like(t)
+    reach = env_mod.departure_reach_m(t[:i + 1], e[:i + 1], zeros[:i + 1], hs)
+    gone = np.interp(t[i] + hs, t, e) - e[i]  # where it is after leaving at once
+    assert reach is not None and np.all(reach >= gone - 0.5) and np.all(reach < gone + 6.0), (reach, gone)
+    assert reach[-1] < 8.0 * 10.0  # it speeds up first
+    on_its_way = np.searchsorted(t, 19.0)
+    assert env_mod.departure_reach_m(t[:on_its_way], e[:on_its_way], zeros[:on_its_way], hs) is None
+    assert env_mod.departure_reach_m(t, zeros, zeros, hs) is None  # never moved: parked
+    long = _stop_and_go(speed=8.0, accel=2.5, hover_s=40.0)
+    j = np.searchsorted(long[0], 60.0 - 0.05)  # 30 s and more into the hover
+    assert env_mod.departure_reach_m(long[0][:j], long[1][:j], zeros[:j], hs) is None
+
+    env = Envelope("none", 0.95)
+    track = Track(600)
+    for k in range(i + 1):
+        row = np.full(len(COLUMNS), np.nan)
+        row[0], row[1], row[2:4], row[-1] = t[k], e[k], 0.0, 0.0
+        track.append(row)
+    centres = np.tile([e[i], 0.0, 0.0], (len(hs), 1))
+    r = env.radii(PredictedPath(hs, centres, np.full(len(hs), 0.5)), "level", track)
+    assert np.all(r >= reach - 1e-9) and np.all(r >= gone - 0.5)
+    assert not np.all(Envelope("none", 0.95, departures=False).radii(
+        PredictedPath(hs, centres, np.full(len(hs), 0.5)), "level", track) >= gone - 0.5)

@@ -38,12 +38,17 @@ def motion(kind: str, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         pos = np.stack([r * np.cos(a), r * np.sin(a), np.full_like(a, 60.0)], axis=1)
         vel = np.stack([-r * w * np.sin(a), r * w * np.cos(a), np.zeros_like(a)], axis=1)
         return pos, vel
+    if kind == "lift":  # a multicopter climbing straight up
+        v = np.array([0.0, 0.0, 2.0])
+        return np.outer(t, v) + [5.0, 5.0, 10.0], np.broadcast_to(v, (len(t), 3))
     if kind == "capture":
         return captured_orbit(t)
     raise ValueError(kind)
 
 
-def make_track(kind: str, seconds: float = 40.0, dt: float = 0.1, reported: bool = True) -> Track:
+def make_track(kind: str, seconds: float = 40.0, dt: float = 0.1, reported: bool = True,
+               zero_velocity: bool = False) -> Track:
+    """A track of ``motion(kind)``, its velocity reported, absent or (``zero_velocity``) zero."""
     t = np.arange(0.0, seconds + 1e-9, dt)
     pos, vel = motion(kind, t)
     track = Track(600)
@@ -51,7 +56,7 @@ def make_track(kind: str, seconds: float = 40.0, dt: float = 0.1, reported: bool
         row = np.full(len(COLUMNS), np.nan)
         row[0], row[1:4], row[-1] = T0 + t[i], pos[i], 0.0
         if reported:
-            row[4:7] = vel[i]
+            row[4:7] = 0.0 if zero_velocity else vel[i]
         track.append(row)
     return track
 
@@ -365,6 +370,20 @@ def test_reported_velocity_in_a_tight_slow_link_turn_is_checked_against_the_tang
     assert was_used == used
     if used:
         assert np.allclose(vel[-1, :2], rows[-1, [COL["ve_m_s"], COL["vn_m_s"]]])
+
+
+@pytest.mark.parametrize("name", ["state_aware", "constant_velocity", "kf_cv"])
+def test_a_velocity_left_at_zero_is_not_taken_for_a_hover(name):
+    """An autopilot that leaves GLOBAL_POSITION_INT's velocity at zero, on a multicopter
+    climbing straight up at 2 m/s: the check's tolerance alone took the zero (within 2 m/s
+    of the positions' velocity), and the climb was predicted to stop. Now it climbs as with
+    its true velocity reported."""
+    hs = np.array([1.0, 3.0, 5.0])
+    zero = STATELESS[name]().predict(make_track("lift", seconds=20.0, zero_velocity=True), "climb", hs)
+    true = STATELESS[name]().predict(make_track("lift", seconds=20.0), "climb", hs)
+    climbed = true.centres_enu_m[:, 2] - make_track("lift", seconds=20.0).pos[-1, 2]
+    assert np.all(climbed > 1.5 * hs)
+    assert np.allclose(zero.centres_enu_m[:, 2], true.centres_enu_m[:, 2], atol=0.3)
 
 
 @pytest.mark.parametrize("reported", [True, False], ids=["true", "zero"])
