@@ -350,8 +350,7 @@ def test_a_hovering_vehicle_is_allowed_to_leave_at_the_speed_and_acceleration_it
         row = np.full(len(COLUMNS), np.nan)
         row[0], row[1], row[2:4], row[-1] = t[k], e[k], 0.0, 0.0
         track.append(row)
-    centres = np.tile([e[i], 0.0, 0.0], (len(hs), 1))
-    r = env.radii(PredictedPath(hs, centres, np.full(len(hs), 0.5)), "level", track)
+    path = PredictedPath(hs, np.tile([e[i], 0.0, 0.0], (len(hs), 1)), np.full(len(hs), 0.5))
+    r = env.radii(path, "level", track)
     assert np.all(r >= reach - 1e-9) and np.all(r >= gone - 0.5)
-    assert not np.all(Envelope("none", 0.95, departures=False).radii(
-        PredictedPath(hs, centres, np.full(len(hs), 0.5)), "level", track) >= gone - 0.5)
+    assert not np.all(Envelope("none", 0.95, departures=False).radii(path, "level", track) >= gone - 0.5)

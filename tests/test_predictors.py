@@ -379,9 +379,10 @@ def test_a_velocity_left_at_zero_is_not_taken_for_a_hover(name):
     of the positions' velocity), and the climb was predicted to stop. Now it climbs as with
     its true velocity reported."""
     hs = np.array([1.0, 3.0, 5.0])
+    lifted = make_track("lift", seconds=20.0)
     zero = STATELESS[name]().predict(make_track("lift", seconds=20.0, zero_velocity=True), "climb", hs)
-    true = STATELESS[name]().predict(make_track("lift", seconds=20.0), "climb", hs)
-    climbed = true.centres_enu_m[:, 2] - make_track("lift", seconds=20.0).pos[-1, 2]
+    true = STATELESS[name]().predict(lifted, "climb", hs)
+    climbed = true.centres_enu_m[:, 2] - lifted.pos[-1, 2]
     assert np.all(climbed > 1.5 * hs)
     assert np.allclose(zero.centres_enu_m[:, 2], true.centres_enu_m[:, 2], atol=0.3)
 
