@@ -106,3 +106,24 @@ def test_garbage_inside_a_real_dataflash_log_is_skipped_and_counted(tmp_path):
     name, samples, report, damage = _read(bad)
     assert name == "dataflash" and report["bad_record"] == 1
     assert len(samples) >= 20 and "truncated" in damage
+
+
+@pytest.mark.parametrize("topic, field", [(b"vehicle_local_position:", b"float vz;"),
+                                          (b"vehicle_global_position:", b"double lat;")])
+def test_a_real_ulog_with_a_field_renamed_by_damage_still_reads(topic, field, tmp_path):
+    """One byte of a format definition damaged (found by the fuzz test): a field the reader
+    needs is missing from its topic. Without ``vz`` the local position gives no vertical
+    velocity; without ``lat`` the global position is dropped, counted as ``damaged_topic``,
+    and the GPS topic places the vehicle, at its own rate."""
+    data = bytearray(_path("px4_sitl_events.ulg").read_bytes())
+    at = data.find(field, data.find(b"F" + topic))
+    data[at + len(field) - 3] = 0  # "float vz;" -> "float v\0;", as the fuzz test had it
+    damaged = tmp_path / "renamed.ulg"
+    damaged.write_bytes(bytes(data))
+    name, samples, report, damage = _read(damaged)
+    _, whole, _, _ = _read(_path("px4_sitl_events.ulg"))
+    assert name == "ulog" and damage == "", report
+    if field == b"float vz;":
+        assert len(samples) == len(whole) and "damaged_topic" not in report
+    else:
+        assert report["damaged_topic"] == 1 and len(samples) > len(whole)

@@ -31,7 +31,9 @@ loop) are used as they are, and otherwise the boot is placed at ``FALLBACK_EPOCH
 still in order but visibly not on the calendar.
 
 A file that pyulog cannot parse is a ``LogFormatError``; a file that ends inside a
-message gives its samples first and then ``LogFormatError``.
+message gives its samples first and then ``LogFormatError``. A position topic whose format
+definition lost one of the fields above to damage is skipped as ``damaged_topic`` (the next
+one places the vehicle); a missing velocity field gives no velocity on that axis.
 """
 
 from __future__ import annotations
@@ -101,6 +103,16 @@ def _topic(log: Any, name: str) -> dict[str, np.ndarray] | None:
     return min(sets, key=lambda d: d.multi_id).data
 
 
+def _with_fields(data: dict[str, np.ndarray] | None, report: dict[str, int],
+                 *names: str) -> dict[str, np.ndarray] | None:
+    """``data`` if it has every field of ``names``, else None, counted as ``damaged_topic``:
+    a damaged format definition renames a field as easily as it garbles a value."""
+    if data is None or all(name in data for name in names):
+        return data
+    count(report, "damaged_topic")
+    return None
+
+
 def _col(data: dict[str, np.ndarray], *names: str) -> np.ndarray | None:
     for name in names:
         if name in data:
@@ -108,17 +120,22 @@ def _col(data: dict[str, np.ndarray], *names: str) -> np.ndarray | None:
     return None
 
 
-def _gps(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """A GPS topic of any PX4 version in one shape: degrees, metres, m/s, µs."""
+def _gps(data: dict[str, np.ndarray], report: dict[str, int]) -> dict[str, np.ndarray] | None:
+    """A GPS topic of any PX4 version in one shape: degrees, metres, m/s, µs (None when its
+    position fields are missing)."""
     n = len(data["timestamp"])
     nan = np.full(n, np.nan)
     lat = _col(data, "latitude_deg")
     lon = _col(data, "longitude_deg")
-    if lat is None:
+    alt = _col(data, "altitude_msl_m")
+    if lat is None or lon is None:
+        if _with_fields(data, report, "lat", "lon") is None:
+            return None
         lat = np.asarray(data["lat"], dtype=float) * 1e-7
         lon = np.asarray(data["lon"], dtype=float) * 1e-7
-    alt = _col(data, "altitude_msl_m")
     if alt is None:
+        if _with_fields(data, report, "alt") is None:
+            return None
         alt = np.asarray(data["alt"], dtype=float) * 1e-3
     valid = _col(data, "vel_ned_valid")
     rel = _col(data, "timestamp_time_relative")
@@ -191,9 +208,9 @@ class ULogSource:
         return self._samples(log, report), damage
 
     def _samples(self, log: Any, report: dict[str, int]) -> list[TelemetrySample]:
-        glob = _topic(log, "vehicle_global_position")
+        glob = _with_fields(_topic(log, "vehicle_global_position"), report, "lat", "lon", "alt")
         gps_raw = _topic(log, "vehicle_gps_position") or _topic(log, "sensor_gps")
-        gps = _gps(gps_raw) if gps_raw is not None else None
+        gps = _gps(gps_raw, report) if gps_raw is not None else None
         local = _topic(log, "vehicle_local_position")
         status = _topic(log, "vehicle_status")
         vehicle_id = 1
@@ -282,13 +299,15 @@ class ULogSource:
                               VELOCITY_MAX_AGE_S)
             ok = k >= 0
             kk = np.clip(k, 0, None)
-            xy_ok = ok & (np.asarray(local["v_xy_valid"], dtype=bool)[kk]
-                          if "v_xy_valid" in local else ok)
-            z_ok = ok & (np.asarray(local["v_z_valid"], dtype=bool)[kk]
-                         if "v_z_valid" in local else ok)
-            vn = np.where(xy_ok, np.asarray(local["vx"], dtype=float)[kk], np.nan)
-            ve = np.where(xy_ok, np.asarray(local["vy"], dtype=float)[kk], np.nan)
-            vd = np.where(z_ok, np.asarray(local["vz"], dtype=float)[kk], np.nan)
+            if "vx" in local and "vy" in local:
+                xy_ok = ok & (np.asarray(local["v_xy_valid"], dtype=bool)[kk]
+                              if "v_xy_valid" in local else ok)
+                vn = np.where(xy_ok, np.asarray(local["vx"], dtype=float)[kk], np.nan)
+                ve = np.where(xy_ok, np.asarray(local["vy"], dtype=float)[kk], np.nan)
+            if "vz" in local:
+                z_ok = ok & (np.asarray(local["v_z_valid"], dtype=bool)[kk]
+                             if "v_z_valid" in local else ok)
+                vd = np.where(z_ok, np.asarray(local["vz"], dtype=float)[kk], np.nan)
         if gps is not None:
             k = latest_before(t_us * 1e-6, gps["timestamp"] * 1e-6, VELOCITY_MAX_AGE_S)
             kk = np.clip(k, 0, None)
