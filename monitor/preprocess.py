@@ -23,7 +23,8 @@ The three steps of §II-B, each a pure function below, chained by ``StreamingPre
    A position outlier refuses the whole sample (``TelemetryRejected("gps_jump")``); a
    pressure or attitude outlier only blanks that channel, which is then repaired (two
    pressure outliers in a row that agree with each other move the reference instead: the
-   odd one was the reference, e.g. a pressure held over a dropout). The reported velocity
+   odd one was the reference, e.g. a pressure held over a dropout, and the fused altitude
+   takes no barometric step across it). The reported velocity
    is trusted while it agrees with the α-β tracker (smoothed mismatch < 3 m/s + 30 %);
    a vehicle that sends zeros (some autopilots do) falls back to the tracker.
 2. **Repair by Newton interpolation** (``newton_divided_differences``, ``newton_eval``): a
@@ -488,8 +489,11 @@ def _gate_channels(S, I, T, R, WV, WS, P, raw, t):
                 consistent = low[0] - s0 <= r0 <= high[0] + s0
             if consistent:
                 # Two outliers in a row that agree with each other: the reference was
-                # the odd one (e.g. a pressure held over from before a dropout).
+                # the odd one (e.g. a pressure held over from before a dropout). It is
+                # blanked, and the fused altitude takes no increment across it.
                 S[_S_PRESS_REJ] = 0.0
+                R[j, 9] = math.nan
+                S[_S_ZB_PREV] = math.nan
             else:
                 S[_S_PRESS_REJ], S[_S_PRESS_REJ + 1] = 1.0, t
                 S[_S_PRESS_REJ + 2], S[_S_PRESS_REJ + 3] = raw[9], vu

@@ -358,13 +358,16 @@ def fit_sigma(feats: np.ndarray, d2: np.ndarray) -> np.ndarray:
 
 def fit_state_aware(data, prior_h: np.ndarray, prior_v: np.ndarray, min_points: int = 60,
                     by: str = "rec") -> dict[str, Any]:
-    """Per state: the best kinematics window, then per turning phase and horizon the
-    candidate weights and the spread coefficients (``fit_sigma``).
+    """Per state: the best kinematics window, the vertical candidates' weights per horizon,
+    then per turning phase and horizon the horizontal weights and the spread coefficients
+    (``fit_sigma``). The vertical weights are the state's in every phase: the training
+    flights never climb in a turn, so weights fitted per phase held the altitude in every
+    turn, where autopilots change altitude at a waypoint.
 
     Weight arrays are (states + any, phases, H, M); a cell with fewer than
-    ``min_points`` points keeps its prior weights and takes the spread of the same phase
+    ``min_points`` points keeps its prior horizontal weights and takes the spread of the same phase
     over all states (``any``)."""
-    from plugins.state_aware import (DEFAULT_SIGMA_COEF, H_MODELS, N_PHASES, PHASES, V_MODELS,
+    from plugins.state_aware import (DEFAULT_SIGMA_COEF, H_MODELS, N_PHASES, PHASES,
                                      WEIGHT_HORIZONS_S, WEIGHT_KEYS)
 
     cand_h, cand_v, feats, truth, rec, tru, _vt, phase = data
@@ -378,21 +381,24 @@ def fit_state_aware(data, prior_h: np.ndarray, prior_v: np.ndarray, min_points: 
     chosen: dict[str, float] = {}
     report: dict[str, Any] = {}
 
-    def fit_cell(sel: np.ndarray, w: float, si: int, ph: int):
+    def fit_vertical(sel: np.ndarray, w: float, si: int) -> np.ndarray:
+        cv = cand_v[w][sel].astype(float)  # (n, M, H)
+        y = truth[sel]
+        return np.stack([fit_simplex_weights(np.transpose(cv[:, :, hi], (1, 0))[:, :, None], y[:, hi, 2:3],
+                                             prior_v[si, 0, hi]) for hi in range(n_h)])
+
+    def fit_cell(sel: np.ndarray, w: float, si: int, ph: int, wv: np.ndarray):
         ch = cand_h[w][sel].astype(float)  # (n, M, H, 2)
         cv = cand_v[w][sel].astype(float)  # (n, M, H)
         y = truth[sel]
         wh = np.zeros((n_h, len(H_MODELS)))
-        wv = np.zeros((n_h, len(V_MODELS)))
         d2 = np.zeros((int(sel.sum()), n_h))
         for hi in range(n_h):
             wh[hi] = fit_simplex_weights(np.transpose(ch[:, :, hi, :], (1, 0, 2)), y[:, hi, :2], prior_h[si, ph, hi])
-            wv[hi] = fit_simplex_weights(np.transpose(cv[:, :, hi], (1, 0))[:, :, None], y[:, hi, 2:3],
-                                         prior_v[si, ph, hi])
             p_h = np.einsum("nmj,m->nj", ch[:, :, hi, :], wh[hi])
             p_v = cv[:, :, hi] @ wv[hi]
             d2[:, hi] = np.sum((p_h - y[:, hi, :2]) ** 2, axis=1) + (p_v - y[:, hi, 2]) ** 2
-        return wh, wv, np.mean(np.sqrt(d2), axis=0), fit_sigma(feats[w][sel], d2)
+        return wh, np.mean(np.sqrt(d2), axis=0), fit_sigma(feats[w][sel], d2)
 
     for si, key in enumerate(WEIGHT_KEYS):
         in_state = np.ones(len(states), bool) if key == "any" else states == key
@@ -402,25 +408,26 @@ def fit_state_aware(data, prior_h: np.ndarray, prior_v: np.ndarray, min_points: 
         best = None
         for w in windows:
             total, cells = 0.0, []
+            wv = fit_vertical(in_state, w, si)
             for ph in range(N_PHASES):
                 sel = in_state & (phase[w] == ph)
                 if sel.sum() < min_points:
                     cells.append(None)
                     continue
-                wh, wv, err, sg = fit_cell(sel, w, si, ph)
-                cells.append((wh, wv, err, sg, int(sel.sum())))
+                wh, err, sg = fit_cell(sel, w, si, ph, wv)
+                cells.append((wh, err, sg, int(sel.sum())))
                 total += float(np.mean(err[[1, 5, 9, 13, 19]])) * sel.sum()  # 1, 3, 5, 7, 10 s
-            score = total / max(sum(c[4] for c in cells if c), 1)
+            score = total / max(sum(c[3] for c in cells if c), 1)
             if best is None or score < best[0]:
-                best = (score, w, cells)
-        _score, w, cells = best
+                best = (score, w, wv, cells)
+        _score, w, w_v[si], cells = best
         chosen[key] = w
         report[key] = {"window_s": w}
         for ph, cell in enumerate(cells):
             if cell is None:
                 continue
-            wh, wv, err, sg, n = cell
-            w_h[si, ph], w_v[si, ph], sig[si, ph] = wh, wv, sg
+            wh, err, sg, n = cell
+            w_h[si, ph], sig[si, ph] = wh, sg
             fitted_sig[si, ph] = True
             report[key][PHASES[ph]] = {"n": n, "mean_err_1_3_5_10_m": [float(err[i]) for i in (1, 5, 9, 19)]}
     any_i = WEIGHT_KEYS.index("any")

@@ -31,13 +31,16 @@ The recognised state chooses the models' parameters and weights them:
   or speeding up at the rate the speeds' slope gives (``along_track_m``: a multicopter
   braking into a waypoint stops).
 * Vertical candidates: ``vz`` (the current vertical speed held), ``vz_fade`` (fading
-  with ``fade_s``), ``hold`` (level off now).
+  with ``fade_s``), ``hold`` (level off now), ``vz_sure`` (the vertical speed shrunk by
+  its size against ``VZ_NOISE_M_S``, ``vz³ / (vz² + s²)``: a vertical speed within the
+  noise is not extrapolated, a real climb is).
 * Centre at horizon h: ``Σ_m w_h[state, phase, h, m] c_m(h)`` and likewise vertically,
   with weights summing to one, fitted on training flights (``uavmon train predictors``:
   least mean distance, the metric of formula (26)) per recognised state, turning phase
   (``turning_phase``: straight, turning, a turn ending, a turn starting, told by the turn
-  rate the body rates head for against the window's) and horizon, and
-  shipped in ``monitor/models/predictors.npz``; without that file, ``DEFAULT_WEIGHTS``
+  rate the body rates head for against the window's) and horizon (vertically per state
+  and horizon only: the turning phase is horizontal), and shipped in
+  ``monitor/models/predictors.npz``; without that file, ``DEFAULT_WEIGHTS``
   below (straight goes straight, turns end, orbits orbit).
 * Spread: ``sigma(h)² = Σ_j b[state, phase, h, j] x_j`` over ``SIGMA_FEATURES`` (a
   constant, (speed·|ω|)², speed², the fit residual², (speed·|ω_now|)², (speed·|ω_trend −
@@ -68,7 +71,7 @@ from plugins.kinematics import MAX_TURN_RATE_DEG_S, Kinematics, estimate_kinemat
 
 H_MODELS = ("cv", "ct", "ct_fade", "orbit", "ct_rest", "orbit_rest", "ct_recent", "ct_now", "ct_now_fade",
             "ct_recent_fade", "ct_trend", "cv_accel")
-V_MODELS = ("vz", "vz_fade", "hold")
+V_MODELS = ("vz", "vz_fade", "hold", "vz_sure")
 WEIGHT_KEYS = FLIGHT_STATES + ("any",)
 #: Horizons the weight tables are given at; other horizons are interpolated.
 WEIGHT_HORIZONS_S = tuple(round(0.5 * k, 1) for k in range(1, 21))
@@ -116,6 +119,9 @@ SIGMA_FEATURES = ("1", "(speed*omega)^2", "speed^2", "resid^2", "(speed*omega_no
                   "(speed*(omega_trend-omega_now))^2", "a_long^2")
 #: Time constant (s) of the quickly fading turns ``ct_now_fade`` and ``ct_recent_fade``.
 QUICK_FADE_S = 1.0
+#: Vertical speed (m/s) below which ``vz_sure`` mostly holds the altitude: the noise of a
+#: vertical speed fitted to GNSS heights over a short window.
+VZ_NOISE_M_S = 0.5
 #: Time constant (s) with which the turn rate of now goes where its rate of change points: a
 #: bank's response to the autopilot (0.3–0.9 s in the simulator's airframes).
 TREND_TAU_S = 0.8
@@ -443,6 +449,7 @@ def _candidate_paths(p0, v, speed_h, omega, omega_recent, omega_now, omega_trend
     vert[0] = u0 + vz * taus
     vert[1] = u0 + vz * fade_integral(taus, fade_s)
     vert[2] = u0
+    vert[3] = u0 + vz * vz * vz / (vz * vz + VZ_NOISE_M_S * VZ_NOISE_M_S) * taus
     return horiz, vert
 
 

@@ -25,7 +25,7 @@ T0 = 1_700_000_000.0
 
 
 def motion(kind: str, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """True position and velocity (ENU) of three exact motions."""
+    """True position and velocity (ENU) of exact motions."""
     if kind == "line":
         v = np.array([3.0, 4.0, 0.0])
         return np.outer(t, v) + [10.0, -5.0, 50.0], np.broadcast_to(v, (len(t), 3))
@@ -38,6 +38,9 @@ def motion(kind: str, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         pos = np.stack([r * np.cos(a), r * np.sin(a), np.full_like(a, 60.0)], axis=1)
         vel = np.stack([-r * w * np.sin(a), r * w * np.cos(a), np.zeros_like(a)], axis=1)
         return pos, vel
+    if kind == "spiral":  # the circle, climbing at 2.5 m/s (a fixed-wing's loiter to altitude)
+        pos, vel = motion("circle", t)
+        return pos + np.outer(t, [0.0, 0.0, 2.5]), vel + [0.0, 0.0, 2.5]
     if kind == "lift":  # a multicopter climbing straight up
         v = np.array([0.0, 0.0, 2.0])
         return np.outer(t, v) + [5.0, 5.0, 10.0], np.broadcast_to(v, (len(t), 3))
@@ -385,6 +388,17 @@ def test_a_velocity_left_at_zero_is_not_taken_for_a_hover(name):
     climbed = true.centres_enu_m[:, 2] - lifted.pos[-1, 2]
     assert np.all(climbed > 1.5 * hs)
     assert np.allclose(zero.centres_enu_m[:, 2], true.centres_enu_m[:, 2], atol=0.3)
+
+
+@pytest.mark.parametrize("state", ["circle", "turn", "level"])
+def test_a_climb_is_kept_through_a_turn(state):
+    """The training flights never climb while they turn, and their vertical weights, fitted
+    per turning phase, held the altitude in every turn: a fixed-wing changing altitude at a
+    waypoint was predicted to level off. They are fitted per state over all phases now."""
+    hs = np.array([3.0, 5.0, 10.0])
+    spiral = make_track("spiral", seconds=30.0)
+    climbed = StateAwarePredictor().predict(spiral, state, hs).centres_enu_m[:, 2] - spiral.pos[-1, 2]
+    assert np.all(climbed > 0.75 * 2.5 * hs), climbed
 
 
 @pytest.mark.parametrize("reported", [True, False], ids=["true", "zero"])

@@ -335,6 +335,22 @@ def test_pressure_outlier_blanked_and_repaired():
     assert vert.max() < 2.5
 
 
+def test_a_pressure_held_over_an_outage_does_not_lift_the_altitude():
+    """The first sample after an outage carries the last pressure from before it (its
+    SCALED_PRESSURE comes after the position). The next is refused as a pressure outlier,
+    the one after agrees with it, so the held one was the odd one: the fused altitude must
+    not add the climb the held pressure missed (12 m here) on top of the GPS altitude."""
+    samples, truth = flight(drop=(38.0, 6.0))  # climbing at 2 m/s through the outage
+    after = next(i for i, s in enumerate(samples) if s.t_s - T0 >= 44.0)
+    held = samples[after]
+    samples[after] = TelemetrySample(**{**{f: getattr(held, f) for f in held.__slots__},
+                                        "press_hpa": samples[after - 1].press_hpa})
+    pre, track, _ = run(samples)
+    assert pre.counts["gaps"] == 1 and pre.counts["pressure_outlier"] == 1
+    _, vert = errors(track, truth)
+    assert vert.max() < 2.5, vert.max()
+
+
 def test_bad_options():
     with pytest.raises(ConfigError):
         StreamingPreprocessor(grid_step_s=0.0)
