@@ -4,6 +4,7 @@ streaming class on synthetic flights with known truth (glitches, gaps, manoeuvre
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -327,8 +328,7 @@ def test_vehicle_clock_removes_arrival_jitter():
 def test_pressure_outlier_blanked_and_repaired():
     samples, truth = flight()
     bad = samples[150]
-    samples[150] = TelemetrySample(**{**{f: getattr(bad, f) for f in bad.__slots__},
-                                      "press_hpa": bad.press_hpa - 5.0})
+    samples[150] = replace(bad, press_hpa=bad.press_hpa - 5.0)
     pre, track, rejected = run(samples)
     assert not rejected and pre.counts["pressure_outlier"] == 1
     _, vert = errors(track, truth)
@@ -342,9 +342,7 @@ def test_a_pressure_held_over_an_outage_does_not_lift_the_altitude():
     not add the climb the held pressure missed (12 m here) on top of the GPS altitude."""
     samples, truth = flight(drop=(38.0, 6.0))  # climbing at 2 m/s through the outage
     after = next(i for i, s in enumerate(samples) if s.t_s - T0 >= 44.0)
-    held = samples[after]
-    samples[after] = TelemetrySample(**{**{f: getattr(held, f) for f in held.__slots__},
-                                        "press_hpa": samples[after - 1].press_hpa})
+    samples[after] = replace(samples[after], press_hpa=samples[after - 1].press_hpa)
     pre, track, _ = run(samples)
     assert pre.counts["gaps"] == 1 and pre.counts["pressure_outlier"] == 1
     _, vert = errors(track, truth)
@@ -368,8 +366,7 @@ def test_overlapping_glitches_that_outlast_reacquire_are_undone():
         if 13.3 <= dt < 15.3:
             e, n, u = FRAME.to_enu(s.lat_deg, s.lon_deg, s.alt_m)
             lat, lon, alt = FRAME.to_geodetic(e + 50.0 - (20.0 if dt < 13.5 else 0.0), n, u)
-            s = TelemetrySample(**{**{f: getattr(s, f) for f in s.__slots__},
-                                   "lat_deg": float(lat), "lon_deg": float(lon)})
+            s = replace(s, lat_deg=float(lat), lon_deg=float(lon))
         out.append(s)
     pre, track, rejected = run(out)
     assert pre.counts["reacquired"] == 2
