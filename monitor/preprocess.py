@@ -17,8 +17,9 @@ The three steps of §II-B, each a pure function below, chained by ``StreamingPre
    every later sample of a glitch is compared with the last accepted one propagated to its
    time: a GPS jump lasting 0.2–2 s is rejected for its whole duration. A rejection streak
    longer than ``reacquire_s`` means the position really moved: the window restarts there;
-   for ``SHADOW_KEEP_S`` afterwards the abandoned track is dead-reckoned by the velocity,
-   and a sample back on it restarts there at once (overlapping glitches that outlasted
+   for ``SHADOW_KEEP_S`` afterwards the abandoned track is dead-reckoned by the velocity
+   (the reported one if it was trusted then, else the tracker's), and a sample back on it
+   restarts there at once (overlapping glitches that outlasted
    ``reacquire_s``).
    A position outlier refuses the whole sample (``TelemetryRejected("gps_jump")``); a
    pressure or attitude outlier only blanks that channel, which is then repaired (two
@@ -518,9 +519,10 @@ def _gate_channels(S, I, T, R, WV, WS, P, raw, t):
 
 @compiled
 def _shadow_from_baseline(S, T, R, n, t):
-    """The baseline a re-acquisition abandons, dead-reckoned to ``t``."""
+    """The baseline a re-acquisition abandons, dead-reckoned to ``t`` (``S[_S_SHADOW]`` 2
+    when by the reported velocity, which may then carry it on, 1 by the tracker's)."""
     trusted = S[_S_VEL_TRUSTED] != 0.0 and _all_finite(R[n - 1], 3, 6)
-    S[_S_SHADOW], S[_S_SHADOW + 1], S[_S_SHADOW + 8] = 1.0, t, t
+    S[_S_SHADOW], S[_S_SHADOW + 1], S[_S_SHADOW + 8] = 2.0 if trusted else 1.0, t, t
     for i in range(3):
         v = R[n - 1, 3 + i] if trusted else S[_S_AB_VEL + i]
         S[_S_SHADOW + 2 + i] = R[n - 1, i] + v * (t - T[n - 1])
@@ -535,10 +537,16 @@ def _advance_shadow(S, raw, t):
     if t - since > SHADOW_KEEP_S:
         S[_S_SHADOW] = 0.0
         return
-    trusted = S[_S_VEL_TRUSTED] != 0.0 and _all_finite(raw, 3, 6)
+    # The reported velocity carries the shadow on only if it was trusted when the baseline
+    # was abandoned (the new segment's trust starts afresh, and a vehicle that reports zeros
+    # would stop it) and still agrees with the shadow's own, as the tracker's check does.
+    use = S[_S_SHADOW] == 2.0 and _all_finite(raw, 3, 6)
+    if use:
+        de, dn = raw[3] - S[_S_SHADOW + 5], raw[4] - S[_S_SHADOW + 6]
+        use = math.sqrt(de * de + dn * dn) < 3.0 + 0.3 * math.hypot(S[_S_SHADOW + 5], S[_S_SHADOW + 6])
     for i in range(3):
         v = S[_S_SHADOW + 5 + i]
-        v1 = raw[3 + i] if trusted else v
+        v1 = raw[3 + i] if use else v
         S[_S_SHADOW + 2 + i] += 0.5 * (v + v1) * (t - t0)
         S[_S_SHADOW + 5 + i] = v1
     S[_S_SHADOW + 1] = t
@@ -546,10 +554,11 @@ def _advance_shadow(S, raw, t):
 
 @compiled
 def _shadow_fits(S, P, raw):
-    """The position is back on the abandoned baseline."""
+    """The position is back on the abandoned baseline (its height only when a reported
+    velocity carried it: the tracker's vertical speed is GNSS height noise over a step)."""
     return (S[_S_SHADOW] != 0.0 and abs(raw[0] - S[_S_SHADOW + 2]) < P[_P_POS_FLOOR]
             and abs(raw[1] - S[_S_SHADOW + 3]) < P[_P_POS_FLOOR]
-            and abs(raw[2] - S[_S_SHADOW + 4]) < P[_P_ALT_FLOOR])
+            and (S[_S_SHADOW] != 2.0 or abs(raw[2] - S[_S_SHADOW + 4]) < P[_P_ALT_FLOOR]))
 
 
 @compiled

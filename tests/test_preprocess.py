@@ -356,10 +356,12 @@ def test_bad_options():
         StreamingPreprocessor(max_gap_s=0.05)
 
 
-def test_overlapping_glitches_that_outlast_reacquire_are_undone():
+@pytest.mark.parametrize("zero_velocity", [False, True], ids=["velocity", "zeros"])
+def test_overlapping_glitches_that_outlast_reacquire_are_undone(zero_velocity):
     # Two glitches back to back (20 m then 50 m, 3.3 s together): the filter re-acquires
-    # onto the second after reacquire_s, then returns to the true track at once.
-    samples, truth = flight(glitch=(12.0, 1.5, 20.0))
+    # onto the second after reacquire_s, then returns to the true track at once. A vehicle
+    # that reports zeros too: the abandoned track is carried on by the tracker's velocity.
+    samples, truth = flight(glitch=(12.0, 1.5, 20.0), zero_velocity=zero_velocity)
     out = []
     for s in samples:
         dt = s.t_s - T0
