@@ -530,6 +530,12 @@ def _shadow_from_baseline(S, T, R, n, t):
 
 
 @compiled
+def _velocity_tolerance(ve, vn):
+    """How far (m/s) a reported velocity may be from the tracker's and still be trusted."""
+    return 3.0 + 0.3 * math.sqrt(ve * ve + vn * vn)
+
+
+@compiled
 def _advance_shadow(S, raw, t):
     if S[_S_SHADOW] == 0.0:
         return
@@ -537,13 +543,13 @@ def _advance_shadow(S, raw, t):
     if t - since > SHADOW_KEEP_S:
         S[_S_SHADOW] = 0.0
         return
-    # The reported velocity carries the shadow on only if it was trusted when the baseline
-    # was abandoned (the new segment's trust starts afresh, and a vehicle that reports zeros
-    # would stop it) and still agrees with the shadow's own, as the tracker's check does.
+    # The reported velocity carries it on only if it was trusted when the baseline was
+    # abandoned (not the new segment's trust: a vehicle that reports zeros would stop it)
+    # and still agrees with the shadow's own.
     use = S[_S_SHADOW] == 2.0 and _all_finite(raw, 3, 6)
     if use:
         de, dn = raw[3] - S[_S_SHADOW + 5], raw[4] - S[_S_SHADOW + 6]
-        use = math.sqrt(de * de + dn * dn) < 3.0 + 0.3 * math.hypot(S[_S_SHADOW + 5], S[_S_SHADOW + 6])
+        use = math.sqrt(de * de + dn * dn) < _velocity_tolerance(S[_S_SHADOW + 5], S[_S_SHADOW + 6])
     for i in range(3):
         v = S[_S_SHADOW + 5 + i]
         v1 = raw[3 + i] if use else v
@@ -579,7 +585,7 @@ def _update_tracker(S, raw, dt, n):
         ve, vn = S[_S_AB_VEL], S[_S_AB_VEL + 1]
         de, dn = raw[3] - ve, raw[4] - vn
         mismatch = math.sqrt(de * de + dn * dn)
-        tol = 3.0 + 0.3 * math.sqrt(ve * ve + vn * vn)
+        tol = _velocity_tolerance(ve, vn)
         g = 1.0 - math.exp(-dt / 2.0)
         m = S[_S_VEL_MISMATCH]
         m = mismatch if not math.isfinite(m) else m + g * (mismatch - m)
