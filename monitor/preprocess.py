@@ -260,7 +260,9 @@ _S_HAS_ATT, _S_ATT = 17, 18                      # smoothed attitude (3)
 _S_HAS_ROW = 21
 _S_PRESS_REJ = 22                                # has, t, press, vu of the last pressure outlier
 _S_SEGMENT = 26
-_S_SHADOW = 26                                   # has, t, position (3), velocity (3), since
+_S_SHADOW = 26                                   # how carried, t, position (3), velocity (3), since
+#: ``S[_S_SHADOW]``: no shadow, or one carried on by the tracker's velocity or the reported one.
+_NO_SHADOW, _SHADOW_BY_TRACKER, _SHADOW_BY_REPORTED = 0.0, 1.0, 2.0
 _S_GRID_STEP = 35
 _NS = 36
 
@@ -519,10 +521,11 @@ def _gate_channels(S, I, T, R, WV, WS, P, raw, t):
 
 @compiled
 def _shadow_from_baseline(S, T, R, n, t):
-    """The baseline a re-acquisition abandons, dead-reckoned to ``t`` (``S[_S_SHADOW]`` 2
-    when by the reported velocity, which may then carry it on, 1 by the tracker's)."""
+    """The baseline a re-acquisition abandons, dead-reckoned to ``t`` by the reported
+    velocity when it is trusted (which may then carry it on), else by the tracker's."""
     trusted = S[_S_VEL_TRUSTED] != 0.0 and _all_finite(R[n - 1], 3, 6)
-    S[_S_SHADOW], S[_S_SHADOW + 1], S[_S_SHADOW + 8] = 2.0 if trusted else 1.0, t, t
+    S[_S_SHADOW] = _SHADOW_BY_REPORTED if trusted else _SHADOW_BY_TRACKER
+    S[_S_SHADOW + 1], S[_S_SHADOW + 8] = t, t
     for i in range(3):
         v = R[n - 1, 3 + i] if trusted else S[_S_AB_VEL + i]
         S[_S_SHADOW + 2 + i] = R[n - 1, i] + v * (t - T[n - 1])
@@ -537,16 +540,16 @@ def _velocity_tolerance(ve, vn):
 
 @compiled
 def _advance_shadow(S, raw, t):
-    if S[_S_SHADOW] == 0.0:
+    if S[_S_SHADOW] == _NO_SHADOW:
         return
     t0, since = S[_S_SHADOW + 1], S[_S_SHADOW + 8]
     if t - since > SHADOW_KEEP_S:
-        S[_S_SHADOW] = 0.0
+        S[_S_SHADOW] = _NO_SHADOW
         return
     # The reported velocity carries it on only if it was trusted when the baseline was
     # abandoned (not the new segment's trust: a vehicle that reports zeros would stop it)
     # and still agrees with the shadow's own.
-    use = S[_S_SHADOW] == 2.0 and _all_finite(raw, 3, 6)
+    use = S[_S_SHADOW] == _SHADOW_BY_REPORTED and _all_finite(raw, 3, 6)
     if use:
         de, dn = raw[3] - S[_S_SHADOW + 5], raw[4] - S[_S_SHADOW + 6]
         use = math.sqrt(de * de + dn * dn) < _velocity_tolerance(S[_S_SHADOW + 5], S[_S_SHADOW + 6])
@@ -562,9 +565,9 @@ def _advance_shadow(S, raw, t):
 def _shadow_fits(S, P, raw):
     """The position is back on the abandoned baseline (its height only when a reported
     velocity carried it: the tracker's vertical speed is GNSS height noise over a step)."""
-    return (S[_S_SHADOW] != 0.0 and abs(raw[0] - S[_S_SHADOW + 2]) < P[_P_POS_FLOOR]
+    return (S[_S_SHADOW] != _NO_SHADOW and abs(raw[0] - S[_S_SHADOW + 2]) < P[_P_POS_FLOOR]
             and abs(raw[1] - S[_S_SHADOW + 3]) < P[_P_POS_FLOOR]
-            and (S[_S_SHADOW] != 2.0 or abs(raw[2] - S[_S_SHADOW + 4]) < P[_P_ALT_FLOOR]))
+            and (S[_S_SHADOW] != _SHADOW_BY_REPORTED or abs(raw[2] - S[_S_SHADOW + 4]) < P[_P_ALT_FLOOR]))
 
 
 @compiled
@@ -775,7 +778,7 @@ def _advance(S, I, T, R, WV, WS, P, sample, t, n_intervals, nominal, measured_st
             if _shadow_fits(S, P, raw):
                 # The last re-acquisition had locked onto a long glitch: the position
                 # is back on the track dead-reckoned from before it.
-                S[_S_SHADOW] = 0.0
+                S[_S_SHADOW] = _NO_SHADOW
                 _restart(S, I, WS, _C_REACQUIRED)
                 raw[:] = sample
             elif t - S[_S_LAST_ACCEPT] > P[_P_REACQUIRE]:
