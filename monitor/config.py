@@ -85,6 +85,8 @@ class PipelineConfig:
     stored_horizons_s: tuple[float, ...] = (1.0, 3.0, 5.0, 10.0)
     #: Probability the envelope radius is calibrated to contain the true position.
     probability: float = 0.95
+    #: The envelope's widening shared by all of a worker's vehicles (``envelope.FleetFactor``).
+    fleet_factor: bool = True
     preprocessor: str = "default"
     classifier: str = "dagsvm"
     predictor: str = "default"

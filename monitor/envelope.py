@@ -9,7 +9,7 @@ each circle (formulas (19)–(24), Algorithm 2).
 
 How a radius is made::
 
-    r(h) = q_p(predictor, state, h, rate) · sigma(h) · f_h(vehicle)
+    r(h) = q_p(predictor, state, h, rate) · sigma(h) · f_h(vehicle) · F_h(fleet, confidence)
 
 * ``sigma(h)`` is the predictor's own spread (formula (16)/(17) for the Adams model,
   covariance- or residual-based for the others).
@@ -33,6 +33,11 @@ How a radius is made::
   may narrow it too, to ``UNBIASED_F_BOUNDS``: there what the track records is the truth,
   and a vehicle far slower and steadier than the simulator's (indoors) gets tubes of its
   own size instead of the table's.
+* ``F_h`` is the same correction learnt by all the vehicles of a worker together, per band
+  of the classifier's confidence in the recognised state (``FleetFactor``; 1 to 2). A
+  vehicle just discovered starts with it, and it keeps what the models get wrong for this
+  fleet's autopilots, which each vehicle would learn anew: an autopilot's turns that the
+  classifier takes, with low confidence, for level flight or circling (README, Prediction).
 
 Whatever the table says, no radius is smaller than the p-quantile of a consumer GNSS
 position error (``GNSS_SIGMA_M``; 4.0 m at 95 %): the receiver's own bias is invisible in
@@ -95,6 +100,12 @@ UNBIASED_F_BOUNDS = (0.1, 6.0)
 UNBIASED_SIGMA_M = 0.1
 #: The online factor's step ``gamma`` is per this much flight time.
 ACI_TIME_UNIT_S = 0.1
+#: The fleet factor (``FleetFactor``): confidence bands of the recognised state (edges), its
+#: step per ``ACI_TIME_UNIT_S`` of each vehicle's flight (the vehicle factor's is 0.05), and
+#: its bounds: never narrower than the table, at most twice as wide.
+FLEET_CONFIDENCE_EDGES: tuple[float, ...] = (0.5, 0.85, 0.99)
+FLEET_GAMMA = 0.0006
+FLEET_F_BOUNDS = (1.0, 2.0)
 #: A vehicle that covered less than this (m/s, horizontally) over the newest second hovers,
 #: and may leave at any moment (``departure_reach_m``).
 HOVER_SPEED_M_S = 1.0
@@ -424,6 +435,49 @@ def load_calibration(path: str | Path) -> dict[str, CalibrationTable]:
 
 
 # ------------------------------------------------------------------------ online state
+class FleetFactor:
+    """A widening per confidence band and horizon, shared by every vehicle it is given to.
+
+    The vehicle's own factor learns what its own flight shows, but each vehicle starts at 1
+    and unlearns at every change of what it does. What the models get wrong for a whole fleet
+    (its autopilot's turns taken for level flight or circling, where the classifier's
+    confidence is low) shows in every vehicle alike, so the fleet learns it once: each
+    prediction's check against its track (the same check as the vehicle factor's) also
+    moves the factor of the confidence band the prediction was made in, by ``gamma`` per
+    0.1 s of flight, within ``bounds``. It sees no truth, only the tracks; a worker keeps
+    one for all its vehicles and flights (not across restarts).
+    """
+
+    def __init__(self, gamma: float = FLEET_GAMMA, bounds: tuple[float, float] = FLEET_F_BOUNDS,
+                 edges: tuple[float, ...] = FLEET_CONFIDENCE_EDGES):
+        self.gamma = float(gamma)
+        self.log_bounds = (math.log(bounds[0]), math.log(bounds[1]))
+        self.edges = tuple(float(e) for e in edges)
+        self.horizons_s: np.ndarray | None = None
+        self.log_f = np.zeros((len(self.edges) + 1, 0))
+
+    def band(self, confidence: float) -> int:
+        return bisect.bisect_right(self.edges, confidence)
+
+    def sized(self, horizons_s: np.ndarray) -> np.ndarray:
+        """The (bands, H) log factors for these horizons (reset if they changed)."""
+        if self.horizons_s is None or not np.array_equal(horizons_s, self.horizons_s):
+            self.horizons_s = np.array(horizons_s, dtype=float)
+            self.log_f = np.zeros((len(self.edges) + 1, len(self.horizons_s)))
+        return self.log_f
+
+    def factors(self) -> np.ndarray:
+        """(bands, H) current widening factors."""
+        return np.exp(self.log_f)
+
+    def report(self) -> dict:
+        """The factors per band (named by its lowest confidence) and horizon."""
+        lows = (0.0,) + self.edges
+        hs = [] if self.horizons_s is None else self.horizons_s.tolist()
+        return {"horizons_s": hs,
+                "by_confidence": {f">={lo:g}": row.round(3).tolist() for lo, row in zip(lows, self.factors())}}
+
+
 @dataclass
 class _Pending:
     """Predictions issued and not yet fully checked against the track (ring of ``size``)."""
@@ -434,6 +488,7 @@ class _Pending:
     centres: np.ndarray = field(init=False)
     radii: np.ndarray = field(init=False)
     weight: np.ndarray = field(init=False)
+    band: np.ndarray = field(init=False)
     head: int = 0
 
     def __post_init__(self) -> None:
@@ -441,6 +496,7 @@ class _Pending:
         self.centres = np.zeros((self.size, self.n_h, 3))
         self.radii = np.zeros((self.size, self.n_h))
         self.weight = np.zeros(self.size)
+        self.band = np.zeros(self.size, dtype=np.int64)
 
 
 class _OnlineState:
@@ -452,6 +508,7 @@ class _OnlineState:
         self.log_f = np.zeros(len(self.horizons_s))
         self.gamma = gamma
         self.pending = _Pending(size=256, n_h=len(self.horizons_s))
+        self.fleet_log_f: np.ndarray | None = None  # the fleet's table for these horizons
         self.last_t = -math.inf
         self.last_issue_t = -math.inf
         self.checked = 0
@@ -474,7 +531,8 @@ class Envelope:
                  table: CalibrationTable | None = None, source: str = "",
                  online: bool = True, aci_gamma: float | None = None,
                  f_bounds: tuple[float, float] = (1.0, 6.0),
-                 gnss_sigma_m: float = GNSS_SIGMA_M, departures: bool = True):
+                 gnss_sigma_m: float = GNSS_SIGMA_M, departures: bool = True,
+                 fleet: FleetFactor | None = None):
         if not 0.5 <= probability < 1.0:
             raise ValueError(f"probability must be in [0.5, 1), got {probability}")
         self.predictor_name = predictor_name
@@ -488,6 +546,7 @@ class Envelope:
         self._fallback_q = math.sqrt(-math.log(1.0 - self.probability))
         self.min_radius_m = self._fallback_q * max(gnss_sigma_m, 0.0)
         self.departures = departures
+        self.fleet = fleet
         self._states: "weakref.WeakKeyDictionary[Track, _OnlineState]" = weakref.WeakKeyDictionary()
 
     @classmethod
@@ -510,8 +569,9 @@ class Envelope:
         return cls(predictor_name, probability, tables.get(predictor_name), source, **options)
 
     # -- the two verbs the pipeline calls
-    def radii(self, path: PredictedPath, state: str, track: Track) -> np.ndarray:
-        """Radii (H,) m of the spheres that hold the true positions with ``probability``."""
+    def radii(self, path: PredictedPath, state: str, track: Track, confidence: float = 1.0) -> np.ndarray:
+        """Radii (H,) m of the spheres that hold the true positions with ``probability``
+        (``confidence``: the classifier's in ``state``, which picks the fleet factor's band)."""
         h = np.asarray(path.horizons_s, dtype=float)
         sigma = np.maximum(np.asarray(path.sigma_m, dtype=float), 0.05)
         if self.table is not None:
@@ -526,10 +586,15 @@ class Envelope:
             return base if reach is None else np.maximum(base, reach)
         st = self._online_state(track, h)
         self._check_matured(st, track)
-        r = base * np.exp(st.log_f)
+        band = 0
+        if self.fleet is None:
+            r = base * np.exp(st.log_f)
+        else:
+            band = self.fleet.band(confidence)
+            r = base * np.exp(st.log_f + self._fleet_table(st)[band])
         if reach is not None:
             r = np.maximum(r, reach)
-        self._remember(st, track, path, r)
+        self._remember(st, track, path, r, band)
         return r
 
     def normals(self, track: Track, path: PredictedPath) -> np.ndarray:
@@ -562,15 +627,28 @@ class Envelope:
         st.last_t = t_now
         return st
 
+    def _fleet_table(self, st: _OnlineState) -> np.ndarray:
+        table = st.fleet_log_f
+        if table is not self.fleet.log_f:  # first use, or another horizon grid reset it
+            table = st.fleet_log_f = self.fleet.sized(st.horizons_s)
+        return table
+
     def _check_matured(self, st: _OnlineState, track: Track) -> None:
         pend = st.pending
-        checked, misses = _score_matured(pend.target_t, pend.centres, pend.radii, pend.weight, track.t,
-                                         track.pos, st.log_f, self.aci_gamma, self.probability,
-                                         self.log_f_bounds[0], self.log_f_bounds[1])
+        fleet = self.fleet
+        if fleet is None:
+            fleet_log_f, fleet_gamma, fleet_lo, fleet_hi = _NO_FLEET, 0.0, 0.0, 0.0
+        else:
+            fleet_log_f, fleet_gamma = self._fleet_table(st), fleet.gamma
+            fleet_lo, fleet_hi = fleet.log_bounds
+        checked, misses = _score_matured(pend.target_t, pend.centres, pend.radii, pend.weight, pend.band,
+                                         track.t, track.pos, st.log_f, self.aci_gamma, self.probability,
+                                         self.log_f_bounds[0], self.log_f_bounds[1],
+                                         fleet_log_f, fleet_gamma, fleet_lo, fleet_hi)
         st.checked += checked
         st.misses += misses
 
-    def _remember(self, st: _OnlineState, track: Track, path: PredictedPath, r: np.ndarray) -> None:
+    def _remember(self, st: _OnlineState, track: Track, path: PredictedPath, r: np.ndarray, band: int) -> None:
         pend = st.pending
         i = pend.head
         t_now = float(track.t[-1])
@@ -581,17 +659,26 @@ class Envelope:
         pend.target_t[i] = t_now + st.horizons_s
         pend.centres[i] = path.centres_enu_m
         pend.radii[i] = r
+        pend.band[i] = band
         pend.head = (i + 1) % pend.size
 
 
+_NO_FLEET = np.zeros((1, 0))
+
+
 @compiled
-def _score_matured(target_t, centres, radii, weight, t, pos, log_f, gamma, probability, lo, hi):
+def _score_matured(target_t, centres, radii, weight, band, t, pos, log_f, gamma, probability, lo, hi,
+                   fleet_log_f, fleet_gamma, fleet_lo, fleet_hi):
     """Score every pending prediction whose time has come against the track's position
     then (interpolated; ones older than the track are dropped unscored): a miss raises the
     horizon's ``log_f`` by ``gamma·weight·p``, a hit lowers it by ``gamma·weight·(1 - p)``,
-    within [lo, hi]. Marks them done (``target_t`` inf); returns (scored, missed)."""
+    within [lo, hi]; the same for the fleet's ``fleet_log_f`` row of the prediction's
+    ``band`` with ``fleet_gamma`` (none when it has no columns). Marks them done
+    (``target_t`` inf); returns (scored, missed)."""
     t_now, t_first = t[-1] + 1e-5, t[0]
     step = np.zeros(len(log_f))
+    fleet = fleet_log_f.shape[1] > 0
+    fleet_step = np.zeros(fleet_log_f.shape)
     checked = misses = 0
     for i in range(target_t.shape[0]):
         for h in range(target_t.shape[1]):
@@ -607,8 +694,14 @@ def _score_matured(target_t, centres, radii, weight, t, pos, log_f, gamma, proba
                 d2 += d * d
             miss = 1.0 if d2 > radii[i, h] ** 2 else 0.0
             step[h] += weight[i] * (miss - (1.0 - probability))
+            if fleet:
+                fleet_step[band[i], h] += weight[i] * (miss - (1.0 - probability))
             checked += 1
             misses += int(miss)
     for h in range(len(log_f)):  # log_f is within [lo, hi]: a zero step leaves it
         log_f[h] = min(max(log_f[h] + gamma * step[h], lo), hi)
+    if fleet:
+        for b in range(fleet_log_f.shape[0]):
+            for h in range(fleet_log_f.shape[1]):
+                fleet_log_f[b, h] = min(max(fleet_log_f[b, h] + fleet_gamma * fleet_step[b, h], fleet_lo), fleet_hi)
     return checked, misses

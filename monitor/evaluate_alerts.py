@@ -88,7 +88,7 @@ def _episodes(alerts: list) -> dict[str, dict]:
 
 def fly(sim_spec, cfg: config_mod.Config) -> list[dict]:
     """Run one simulation through the pipeline; one result dict per vehicle."""
-    from .pipeline import VehiclePipeline
+    from .pipeline import VehiclePipeline, fleet_factor
     from .sim import simulate
 
     stream, truths = simulate(sim_spec)
@@ -97,6 +97,7 @@ def fly(sim_spec, cfg: config_mod.Config) -> list[dict]:
     lat, lon, _ = home.to_geodetic(ce, cn, 0.0)
     fence = circle_fence("zone", "exclusion", float(lat), float(lon), radius)
     pipes: dict[int, VehiclePipeline] = {}
+    fleet = fleet_factor(cfg)
     alerts: dict[int, list] = defaultdict(list)
     counts: dict[str, int] = {}
     cpu = 0.0
@@ -104,7 +105,7 @@ def fly(sim_spec, cfg: config_mod.Config) -> list[dict]:
     for sample in samples_from_mavlink(stream, counts):
         pipe = pipes.get(sample.vehicle_id)
         if pipe is None:
-            pipe = pipes[sample.vehicle_id] = VehiclePipeline(sample.vehicle_id, cfg, fences=[fence])
+            pipe = pipes[sample.vehicle_id] = VehiclePipeline(sample.vehicle_id, cfg, fences=[fence], fleet=fleet)
         t0 = time.perf_counter()
         step = pipe.process(sample)
         cpu += time.perf_counter() - t0

@@ -229,7 +229,7 @@ class VariantBank:
     """The predictors of every variant (and their envelopes) for one vehicle."""
 
     def __init__(self, variants: Iterable[str], probability: float, calibration: str = "",
-                 online: bool = True, model_path: str = ""):
+                 online: bool = True, model_path: str = "", fleets: dict | None = None):
         from . import registry
         from .envelope import Envelope
 
@@ -241,7 +241,8 @@ class VariantBank:
             if model_path and ep in MODEL_FILE_PLUGINS:
                 opts["model"] = model_path
             self.predictors[v] = registry.create("uavmon.predictors", ep, opts)
-            self.envelopes[v] = Envelope.load(v, probability, calibration, online=online)
+            self.envelopes[v] = Envelope.load(v, probability, calibration, online=online,
+                                              fleet=(fleets or {}).get(v))
 
 
 def collect(flights: Iterable[tuple[Any, tuple]], variants: tuple[str, ...], stride_s: float,
@@ -275,8 +276,12 @@ def collect(flights: Iterable[tuple[Any, tuple]], variants: tuple[str, ...], str
 
 
 def _collect_flights(flights, variants, stride_s, probability, calibration, progress, model_path, cfg, rec, hs):
-    from .envelope import grid_step_s
+    from .envelope import FleetFactor, grid_step_s
     from .pipeline import VehiclePipeline
+
+    # One fleet factor per variant for all the flights, flown one after another through
+    # what is in effect one service.
+    fleets = {v: FleetFactor() for v in variants}
 
     for fi, (spec, (messages, truths)) in enumerate(flights):
         banks: dict[int, VariantBank] = {}
@@ -290,7 +295,7 @@ def _collect_flights(flights, variants, stride_s, probability, calibration, prog
             if bank is None:
                 bank = banks[ctx.vehicle_id] = VariantBank(
                     [v for v in variants if v != DEFAULT_VARIANT], probability, calibration,
-                    model_path=model_path)
+                    model_path=model_path, fleets=fleets)
             # Stateful envelopes/filters see every update; the rest only at the stride.
             due = t >= next_t.get(ctx.vehicle_id, -math.inf)
             if not due:
@@ -315,13 +320,13 @@ def _collect_flights(flights, variants, stride_s, probability, calibration, prog
                     path, radii = res.path, res.radii_m
                 else:
                     path = bank.predictors[v].predict(track, res.state.state, hs)
-                    radii = bank.envelopes[v].radii(path, res.state.state, track)
+                    radii = bank.envelopes[v].radii(path, res.state.state, track, res.state.confidence)
                 rec.centres[v].append(np.asarray(path.centres_enu_m, float))
                 rec.radii[v].append(np.asarray(radii, float))
                 rec.sigma[v].append(np.asarray(path.sigma_m, float))
 
         def make_pipeline(vid: int):
-            return VehiclePipeline(vid, cfg)
+            return VehiclePipeline(vid, cfg, fleet=fleets.get(DEFAULT_VARIANT))
 
         run_flight(messages, truths, on_step, make_pipeline, spec.rate_hz, fi)
         if progress:

@@ -22,7 +22,7 @@ import numpy as np
 
 from . import registry
 from .config import Config
-from .envelope import UNBIASED_F_BOUNDS, UNBIASED_SIGMA_M, Envelope
+from .envelope import UNBIASED_F_BOUNDS, UNBIASED_SIGMA_M, Envelope, FleetFactor
 from .errors import MonitorError, TelemetryRejected
 from .geo import LocalFrame
 from .jit import compiled
@@ -52,13 +52,19 @@ class StepResult:
     alerts: tuple[Alert, ...]
 
 
+def fleet_factor(cfg: Config) -> FleetFactor | None:
+    """The fleet factor a worker's pipelines share, or None when the config turns it off."""
+    return FleetFactor() if cfg.pipeline.fleet_factor else None
+
+
 class VehiclePipeline:
     """All per-vehicle state of the numeric core. ``process`` one sample at a time."""
 
     def __init__(self, vehicle_id: int, cfg: Config, fences: list | None = None,
-                 position_sigma_m: float | None = None):
+                 position_sigma_m: float | None = None, fleet: FleetFactor | None = None):
         """``position_sigma_m``: the hidden error of the positions when they are not a GNSS
-        receiver's (the envelope's floor and online bounds, see ``monitor.envelope``)."""
+        receiver's (the envelope's floor and online bounds, see ``monitor.envelope``);
+        ``fleet``: the envelope's factor shared with the other vehicles (``FleetFactor``)."""
         p = cfg.pipeline
         self.vehicle_id = vehicle_id
         self.cfg = cfg
@@ -73,7 +79,7 @@ class VehiclePipeline:
             hidden["gnss_sigma_m"] = float(position_sigma_m)
             if position_sigma_m <= UNBIASED_SIGMA_M:
                 hidden["f_bounds"] = UNBIASED_F_BOUNDS
-        self.envelope = Envelope.load(self.model_name, p.probability, **hidden)
+        self.envelope = Envelope.load(self.model_name, p.probability, fleet=fleet, **hidden)
         self.horizons_s = np.asarray(p.horizons_s, dtype=float)
         self.fences = list(fences or [])
         self._geofence = None
@@ -185,7 +191,7 @@ def _predict(st: _Step) -> None:
 
 def _envelope(st: _Step) -> None:
     p = st.pipe
-    st.radii = np.asarray(p.envelope.radii(st.path, st.state.state, p.track), dtype=float)
+    st.radii = np.asarray(p.envelope.radii(st.path, st.state.state, p.track, st.state.confidence), dtype=float)
     st.normals = np.asarray(p.envelope.normals(p.track, st.path), dtype=float)
 
 

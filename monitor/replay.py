@@ -18,7 +18,7 @@ from pathlib import Path
 
 from . import config as config_mod
 from .errors import InputError, LogFormatError
-from .pipeline import VehiclePipeline
+from .pipeline import VehiclePipeline, fleet_factor
 from .run_cli import load_fences
 from .sources import open_log
 from .store import HistoryStore
@@ -48,6 +48,7 @@ def replay_file(path: str, store: HistoryStore, cfg: config_mod.Config, fences: 
     source_name, source = open_log(path)
     report: dict[str, int] = {}
     pipelines: dict[int, VehiclePipeline] = {}
+    fleet = fleet_factor(cfg)
     flights: dict[int, int] = {}
     last_t: dict[int, float] = {}
     stored = cfg.pipeline.stored_horizons_s
@@ -59,7 +60,7 @@ def replay_file(path: str, store: HistoryStore, cfg: config_mod.Config, fences: 
             if pipe is None:
                 sigma = position_sigma_m if position_sigma_m is not None else getattr(
                     source, "position_sigma_m", {}).get(vid)
-                pipe = pipelines[vid] = VehiclePipeline(vid, cfg, fences + per_vehicle.get(vid, []), sigma)
+                pipe = pipelines[vid] = VehiclePipeline(vid, cfg, fences + per_vehicle.get(vid, []), sigma, fleet)
                 flights[vid] = store.open_flight(vid, f"replay:{source_name}:{Path(path).name}", sample.t_s)
             last_t[vid] = sample.t_s
             result = pipe.process(sample)

@@ -43,7 +43,7 @@ from .ingest import Inbox, MavlinkIngest
 from .ingest_process import IngestProcess
 from .latency import LatencyHistogram
 from .messages import VehicleStatus, encode
-from .pipeline import StepResult, VehiclePipeline, process_batch, warm_up
+from .pipeline import StepResult, VehiclePipeline, fleet_factor, process_batch, warm_up
 from .protocols import SinkContext
 from .store import StoreWriter
 
@@ -96,6 +96,7 @@ class Service:
         self.cfg = cfg
         self.fences = list(fences or [])
         self.fences_per_vehicle = fences_per_vehicle or {}
+        self.fleet = fleet_factor(cfg)
         self.vehicles: dict[int, Vehicle] = {}
         self.flights: dict[int, int] = {}
         self.latency = LatencyHistogram()  # receipt to publish, of every update published
@@ -192,7 +193,7 @@ class Service:
         v.is_vehicle = True
         v.discovered_s = t_s
         fences = self.fences + self.fences_per_vehicle.get(v.system_id, [])
-        v.pipeline = VehiclePipeline(v.system_id, self.cfg, fences)
+        v.pipeline = VehiclePipeline(v.system_id, self.cfg, fences, fleet=self.fleet)
         gc.freeze()  # its models and buffers live as long as the vehicle: see run()
         if self.writer:
             v.flight_id = self.writer.open_flight(v.system_id, "live", t_s)
@@ -422,4 +423,5 @@ class Service:
                       "errors": getattr(self.writer, "errors", 0)} if self.writer else {},
             "gc": {"frozen_objects": gc.get_freeze_count(),
                    "full_collections": gc.get_stats()[2]["collections"]},
+            "fleet_factor": self.fleet.report() if self.fleet is not None else {},
         }

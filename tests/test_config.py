@@ -17,6 +17,13 @@ def test_deploy_example_loads():
     assert cfg.zenoh.listen == ("tcp/127.0.0.1:7447",)
 
 
+def test_the_fleet_factor_is_on_by_default_and_can_be_turned_off():
+    from monitor.pipeline import fleet_factor
+
+    assert fleet_factor(config.load(None)) is not None
+    assert fleet_factor(config.replace(config.load(None), pipeline={"fleet_factor": False})) is None
+
+
 @pytest.mark.parametrize("text,needle", [
     ("[service\nactive = 1", "not valid TOML"),
     ("[service]\nactive = 1", "service.active: expected true or false"),

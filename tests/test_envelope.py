@@ -11,7 +11,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from monitor import envelope as env_mod
-from monitor.envelope import (CalibrationTable, Envelope, circle_points, combine_axes,
+from monitor.envelope import (CalibrationTable, Envelope, FleetFactor, circle_points, combine_axes,
                               conformal_quantile, fit_calibration_table, givens_matrix,
                               leverage_interval_radius, load_calibration,
                               regression_interval_radius, save_calibration, travel_normals)
@@ -272,6 +272,40 @@ def test_a_track_reset_forgets_pending_predictions_but_keeps_the_factor():
     track.append(row)
     env.radii(PredictedPath(hs, np.array([[0.0, 0, 0]]), np.array([1.0])), "level", track)
     assert env.factors(track)[0] == pytest.approx(f)
+
+
+def _still_row(t: float) -> np.ndarray:
+    row = np.full(len(COLUMNS), np.nan)
+    row[0], row[1:4], row[-1] = t, 0.0, 0.0
+    return row
+
+
+def test_the_fleet_factor_hands_what_earlier_vehicles_learnt_to_a_new_one_in_the_same_band():
+    """Predictions made with low confidence are 3x too narrow, confident ones fit: the fleet
+    widens the low band (within its bounds) and leaves the confident one at the table, so a
+    vehicle just discovered starts with the widening its predecessors learnt."""
+    rng = np.random.default_rng(5)
+    fleet = FleetFactor()
+    env = Envelope("none", 0.95, fleet=fleet)
+    hs = np.array([1.0, 3.0])
+    for _vehicle in range(4):
+        track = Track(400)
+        for i in range(3000):
+            track.append(_still_row(i * 0.1))
+            confident = i % 2 == 0
+            centres = np.zeros((2, 3))
+            centres[:, :2] = rng.normal(0.0, 1.0 if confident else 3.0, size=(2, 2))  # truth: the origin
+            env.radii(PredictedPath(hs, centres, np.full(2, 3.0)), "level", track, 0.995 if confident else 0.3)
+    f = fleet.factors()
+    assert np.all(f[fleet.band(0.3)] > 1.1) and np.all((f >= 1.0) & (f <= 2.0)), f
+    assert np.all(f[fleet.band(0.995)] == 1.0), f
+    new = Track(400)
+    new.append(_still_row(0.0))
+    path = PredictedPath(hs, np.zeros((2, 3)), np.full(2, 3.0))
+    low, high = env.radii(path, "level", new, 0.3), env.radii(path, "level", new, 0.995)
+    assert np.allclose(low / high, f[fleet.band(0.3)]), (low, high)
+    alone = Envelope("none", 0.95)
+    assert np.allclose(alone.radii(path, "level", new, 0.3), high)  # no fleet: no widening
 
 
 @pytest.mark.parametrize("unbiased", [False, True], ids=["gnss", "motion_capture"])

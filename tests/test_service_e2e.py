@@ -150,6 +150,9 @@ def test_three_vehicles_end_to_end(tmp_path, udp_port):
     assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     figures = json.loads(report.read_text())
     assert figures["gc"]["frozen_objects"] > 10_000  # long-lived objects out of the collector's way
+    fleet = figures["fleet_factor"]  # one for the three vehicles, learnt from their tracks
+    assert fleet["horizons_s"] == p["horizons_s"]
+    assert all(1.0 <= f <= 2.0 for row in fleet["by_confidence"].values() for f in row), fleet
     print(f"\nreceipt-to-publish latency p50 {figures['latency_p50_ms']:.2f} ms, "
           f"p99 {figures['latency_p99_ms']:.2f} ms over {figures['processed']} updates; "
           f"SIGTERM to exit {took:.2f} s")

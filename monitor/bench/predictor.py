@@ -43,12 +43,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _measure_fleet(samples, cfg, batch: int) -> float:
     """CPU µs per update of a fleet's samples (time order), ``batch`` at a time."""
-    from monitor.pipeline import VehiclePipeline, process_batch
+    from monitor.pipeline import VehiclePipeline, fleet_factor, process_batch
 
     pipes = {}
+    fleet = fleet_factor(cfg)
     for s in samples:
         if s.vehicle_id not in pipes:
-            pipes[s.vehicle_id] = VehiclePipeline(s.vehicle_id, cfg)
+            pipes[s.vehicle_id] = VehiclePipeline(s.vehicle_id, cfg, fleet=fleet)
     warm = len(samples) // 4  # the tracks fill, the filters start: not steady state
     for s in samples[:warm]:
         pipes[s.vehicle_id].process(s)
@@ -72,9 +73,9 @@ def _measure_fleet(samples, cfg, batch: int) -> float:
 
 def _measure_pipeline(samples, cfg) -> np.ndarray:
     from monitor.messages import encode
-    from monitor.pipeline import VehiclePipeline
+    from monitor.pipeline import VehiclePipeline, fleet_factor
 
-    pipe = VehiclePipeline(samples[0].vehicle_id, cfg)
+    pipe = VehiclePipeline(samples[0].vehicle_id, cfg, fleet=fleet_factor(cfg))
     times = []
     gc.disable()
     try:
@@ -94,11 +95,11 @@ def _measure_pipeline(samples, cfg) -> np.ndarray:
 
 def _measure(samples, factory, envelope_name: str, cfg) -> np.ndarray:
     from monitor.envelope import Envelope
-    from monitor.pipeline import VehiclePipeline
+    from monitor.pipeline import VehiclePipeline, fleet_factor
 
     pipe = VehiclePipeline(samples[0].vehicle_id, cfg)
     predictor = factory()
-    envelope = Envelope.load(envelope_name, cfg.pipeline.probability)
+    envelope = Envelope.load(envelope_name, cfg.pipeline.probability, fleet=fleet_factor(cfg))
     hs = np.asarray(cfg.pipeline.horizons_s, dtype=float)
     times = []
     gc.disable()
@@ -110,7 +111,7 @@ def _measure(samples, factory, envelope_name: str, cfg) -> np.ndarray:
             state = res.state.state
             t0 = time.perf_counter()
             path = predictor.predict(pipe.track, state, hs)
-            envelope.radii(path, state, pipe.track)
+            envelope.radii(path, state, pipe.track, res.state.confidence)
             envelope.normals(pipe.track, path)
             times.append(time.perf_counter() - t0)
     finally:
