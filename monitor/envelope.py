@@ -445,7 +445,9 @@ class FleetFactor:
     prediction's check against its track (the same check as the vehicle factor's) also
     moves the factor of the confidence band the prediction was made in, by ``gamma`` per
     0.1 s of flight, within ``bounds``. It sees no truth, only the tracks; a worker keeps
-    one for all its vehicles and flights (not across restarts).
+    one for all its vehicles and flights (not across restarts). A vehicle far off its own
+    predictions raises its own factor about 80 times faster than the fleet's, so once that
+    covers it the fleet sees few of its misses: one vehicle does not widen the others.
     """
 
     def __init__(self, gamma: float = FLEET_GAMMA, bounds: tuple[float, float] = FLEET_F_BOUNDS,

@@ -308,6 +308,24 @@ def test_the_fleet_factor_hands_what_earlier_vehicles_learnt_to_a_new_one_in_the
     assert np.allclose(alone.radii(path, "level", new, 0.3), high)  # no fleet: no widening
 
 
+def test_one_vehicle_far_off_widens_its_own_envelope_not_the_fleets():
+    """A vehicle whose errors are 4x its spread learns that in its own factor within seconds, so
+    the few misses the fleet sees from it barely move the factor the others are given."""
+    rng = np.random.default_rng(6)
+    fleet = FleetFactor()
+    env = Envelope("none", 0.95, fleet=fleet)
+    hs = np.array([1.0, 3.0])
+    tracks = [Track(400) for _ in range(4)]
+    for i in range(3000):
+        for k, track in enumerate(tracks):
+            track.append(_still_row(i * 0.1))
+            centres = np.zeros((2, 3))
+            centres[:, :2] = rng.normal(0.0, 4.0 if k == 0 else 1.0, size=(2, 2))  # truth: the origin
+            env.radii(PredictedPath(hs, centres, np.full(2, 1.0)), "level", track, 0.3)
+    assert np.all(env.factors(tracks[0]) > 2.0), env.factors(tracks[0])  # 2.45 covers it
+    assert np.all(fleet.factors()[fleet.band(0.3)] < 1.05), fleet.factors()
+
+
 @pytest.mark.parametrize("unbiased", [False, True], ids=["gnss", "motion_capture"])
 def test_only_unbiased_positions_let_the_online_factor_narrow_the_radius(unbiased):
     """Sigma 3x too large: with GNSS positions (a bias they cannot show) the factor stays at 1
