@@ -34,10 +34,8 @@ How a radius is made::
   and a vehicle far slower and steadier than the simulator's (indoors) gets tubes of its
   own size instead of the table's.
 * ``F_h`` is the same correction learnt by all the vehicles of a worker together, per band
-  of the classifier's confidence in the recognised state (``FleetFactor``; 1 to 2). A
-  vehicle just discovered starts with it, and it keeps what the models get wrong for this
-  fleet's autopilots, which each vehicle would learn anew: an autopilot's turns that the
-  classifier takes, with low confidence, for level flight or circling (README, Prediction).
+  of the classifier's confidence in the recognised state (``FleetFactor``; 1 to 2), so a
+  vehicle just discovered starts with what its fleet has learnt (README, Prediction).
 
 Whatever the table says, no radius is smaller than the p-quantile of a consumer GNSS
 position error (``GNSS_SIGMA_M``; 4.0 m at 95 %): the receiver's own bias is invisible in
@@ -695,9 +693,10 @@ def _score_matured(target_t, centres, radii, weight, band, t, pos, log_f, gamma,
                 d = np.interp(target, t, pos[:, c]) - centres[i, h, c]
                 d2 += d * d
             miss = 1.0 if d2 > radii[i, h] ** 2 else 0.0
-            step[h] += weight[i] * (miss - (1.0 - probability))
+            s = weight[i] * (miss - (1.0 - probability))
+            step[h] += s
             if fleet:
-                fleet_step[band[i], h] += weight[i] * (miss - (1.0 - probability))
+                fleet_step[band[i], h] += s
             checked += 1
             misses += int(miss)
     for h in range(len(log_f)):  # log_f is within [lo, hi]: a zero step leaves it
