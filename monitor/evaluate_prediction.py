@@ -203,6 +203,7 @@ class Records:
     sigma: dict = field(default_factory=dict)
     flight: list = field(default_factory=list)
     velocity_reported: list = field(default_factory=list)  # False: the flight sent zero velocity
+    fleet: dict = field(default_factory=dict)  # variant -> its fleet factor after the last flight
 
     def arrays(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -331,6 +332,7 @@ def _collect_flights(flights, variants, stride_s, probability, calibration, prog
         run_flight(messages, truths, on_step, make_pipeline, spec.rate_hz, fi)
         if progress:
             print(f"  flight {fi + 1}: {len(rec.t)} prediction times so far", file=sys.stderr, flush=True)
+    rec.fleet = {v: f.report() for v, f in fleets.items()}
 
 
 # ---------------------------------------------------------------------------- metrics
@@ -508,6 +510,12 @@ def format_table(summary: dict[str, Any]) -> str:
         for link, cell in r.get("by_link", {}).items():
             lines.append(f"  {link:<28} n {cell['n']:5d}: default / constant velocity "
                          f"3 s {cell['vs_cv_3s']:.3f}, 5 s {cell['vs_cv_5s']:.3f}")
+    fleet = summary.get("fleet_factor") or {}
+    if fleet.get("horizons_s"):
+        hs = np.asarray(fleet["horizons_s"])
+        ks = [int(np.argmin(abs(hs - h))) for h in (1.0, 3.0, 5.0, 10.0)]
+        lines += ["", "default's fleet factor after the last flight, at 1 / 3 / 5 / 10 s, by the classifier's confidence:"]
+        lines += [f"  {band:<8} " + " ".join(f"{row[k]:.2f}" for k in ks) for band, row in fleet["by_confidence"].items()]
     lines += ["", "does state recognition help? (mu of formula (26), m; with / without):"]
     for base in ("bpnet", "adams", "state_aware"):
         if base in summary["variants"] and f"{base}_nostate" in summary["variants"]:
@@ -831,6 +839,7 @@ def run(args: argparse.Namespace) -> int:
     summary = summarise(arr, rec.horizons_s, variants)
     summary["command"] = " ".join(["uavmon", "evaluate", "prediction"] + sys.argv[3:])
     summary["probability"] = args.probability
+    summary["fleet_factor"] = rec.fleet.get(DEFAULT_VARIANT, {})
     summary["flights"] = {"n": args.flights, "seed": args.seed, "param_ranges": args.param_ranges,
                           "vehicles": args.vehicles, "duration_s": args.duration,
                           "scenario": args.scenario, "rates_hz": list(args.rates)}

@@ -36,6 +36,11 @@ def test_records_hold_every_variant_at_every_prediction_time(small_run):
     assert set(arr["truth_state"]) <= set(FLIGHT_STATES)
     # The truth ends with the flight: late horizons are NaN there, never wrong numbers.
     assert np.isnan(arr["truth"][-1, -1]).all()
+    # Each variant's fleet factor, learnt over the flights, is kept for the report.
+    for v in FAST:
+        fleet = rec.fleet[v]
+        assert fleet["horizons_s"] == list(rec.horizons_s)
+        assert all(1.0 <= f <= 2.0 for row in fleet["by_confidence"].values() for f in row)
 
 
 def test_summary_table_and_ratios(small_run):
