@@ -512,8 +512,7 @@ def format_table(summary: dict[str, Any]) -> str:
                          f"3 s {cell['vs_cv_3s']:.3f}, 5 s {cell['vs_cv_5s']:.3f}")
     fleet = summary.get("fleet_factor") or {}
     if fleet.get("horizons_s"):
-        hs = np.asarray(fleet["horizons_s"])
-        ks = [int(np.argmin(abs(hs - h))) for h in (1.0, 3.0, 5.0, 10.0)]
+        ks = [horizon_index(np.asarray(fleet["horizons_s"]), h) for h in (1.0, 3.0, 5.0, 10.0)]
         lines += ["", "default's fleet factor after the last flight, at 1 / 3 / 5 / 10 s, by the classifier's confidence:"]
         lines += [f"  {band:<8} " + " ".join(f"{row[k]:.2f}" for k in ks) for band, row in fleet["by_confidence"].items()]
     lines += ["", "does state recognition help? (mu of formula (26), m; with / without):"]

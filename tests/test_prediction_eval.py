@@ -55,8 +55,10 @@ def test_summary_table_and_ratios(small_run):
     assert r["best_single_baseline"] == "coordinated_turn"
     assert math.isclose(r["vs_cv_5s"], summary["variants"]["state_aware"]["fde_5s"]
                         / summary["variants"]["constant_velocity"]["fde_5s"])
+    summary["fleet_factor"] = rec.fleet["state_aware"]
     text = ev.format_table(summary)
     assert "Figure 8" in text and "state_aware" in text and "recognition" in text
+    assert "fleet factor after the last flight" in text and ">=0.99" in text
     cov = summary["coverage"]["state_aware"]
     listed = {(c["by"], c["state"], c["horizon_s"]) for c in cov["out_of_band"]}
     for key in ("truth_state", "state"):
