@@ -85,14 +85,17 @@ def test_conformal_quantile_is_the_finite_sample_order_statistic():
     assert conformal_quantile(scores, 0.5) == 10.0
 
 
+def _row(t: float, pos=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """A track row at ``t`` and ENU position ``pos`` (the other columns unknown)."""
+    row = np.full(len(COLUMNS), np.nan)
+    row[0], row[1:4], row[-1] = t, pos, 0.0
+    return row
+
+
 def _track_at(t: float, pos, dt: float = 0.1, n: int = 30) -> Track:
     tr = Track(100)
     for i in range(n):
-        row = np.full(len(COLUMNS), np.nan)
-        row[0] = t - (n - 1 - i) * dt
-        row[1:4] = pos
-        row[-1] = 0.0
-        tr.append(row)
+        tr.append(_row(t - (n - 1 - i) * dt, pos))
     return tr
 
 
@@ -223,11 +226,7 @@ def test_online_factor_reaches_the_probability_on_a_vehicle_the_table_does_not_f
     hs = np.array([1.0, 3.0, 5.0])
     hits = []
     for i in range(6000):
-        t = i * 0.1
-        row = np.full(len(COLUMNS), np.nan)
-        row[0], row[-1] = t, 0.0
-        row[1:4] = 0.0
-        track.append(row)
+        track.append(_row(i * 0.1))
         errs = rng.normal(0.0, 3.0, size=(3, 2)) * hs[:, None] ** 0.5  # true error, sigma 3x larger
         centres = np.zeros((3, 3))
         centres[:, :2] = errs  # truth is the origin
@@ -247,9 +246,7 @@ def test_each_pending_prediction_is_checked_once_per_horizon_when_its_time_comes
     hs = np.array([0.5, 1.0, 3.0, 7.5])
     n = 300
     for i in range(n):
-        row = np.full(len(COLUMNS), np.nan)
-        row[0], row[1:4], row[-1] = i * 0.1, 0.0, 0.0
-        track.append(row)
+        track.append(_row(i * 0.1))
         env.radii(PredictedPath(hs, np.zeros((4, 3)), np.ones(4)), "level", track)
     st = env._states[track]
     due = sum(max(0, n - round(h / 0.1)) for h in hs)  # the newest update checks before it issues
@@ -261,23 +258,14 @@ def test_a_track_reset_forgets_pending_predictions_but_keeps_the_factor():
     track = _track_at(100.0, [0, 0, 0])
     hs = np.array([1.0])
     for i in range(50):
-        row = np.full(len(COLUMNS), np.nan)
-        row[0], row[1:4], row[-1] = 100.0 + 0.1 * (i + 1), 0.0, 0.0
-        track.append(row)
+        track.append(_row(100.0 + 0.1 * (i + 1)))
         env.radii(PredictedPath(hs, np.array([[10.0, 0, 0]]), np.array([1.0])), "level", track)
     f = env.factors(track)[0]
     assert f > 1.0  # every prediction missed
     track.reset()
-    row[0] = 50.0  # a restart earlier in time (a new replay)
-    track.append(row)
+    track.append(_row(50.0))  # a restart earlier in time (a new replay)
     env.radii(PredictedPath(hs, np.array([[0.0, 0, 0]]), np.array([1.0])), "level", track)
     assert env.factors(track)[0] == pytest.approx(f)
-
-
-def _still_row(t: float) -> np.ndarray:
-    row = np.full(len(COLUMNS), np.nan)
-    row[0], row[1:4], row[-1] = t, 0.0, 0.0
-    return row
 
 
 def test_the_fleet_factor_hands_what_earlier_vehicles_learnt_to_a_new_one_in_the_same_band():
@@ -291,7 +279,7 @@ def test_the_fleet_factor_hands_what_earlier_vehicles_learnt_to_a_new_one_in_the
     for _vehicle in range(4):
         track = Track(400)
         for i in range(3000):
-            track.append(_still_row(i * 0.1))
+            track.append(_row(i * 0.1))
             confident = i % 2 == 0
             centres = np.zeros((2, 3))
             centres[:, :2] = rng.normal(0.0, 1.0 if confident else 3.0, size=(2, 2))  # truth: the origin
@@ -300,7 +288,7 @@ def test_the_fleet_factor_hands_what_earlier_vehicles_learnt_to_a_new_one_in_the
     assert np.all(f[fleet.band(0.3)] > 1.1) and np.all((f >= 1.0) & (f <= 2.0)), f
     assert np.all(f[fleet.band(0.995)] == 1.0), f
     new = Track(400)
-    new.append(_still_row(0.0))
+    new.append(_row(0.0))
     path = PredictedPath(hs, np.zeros((2, 3)), np.full(2, 3.0))
     low, high = env.radii(path, "level", new, 0.3), env.radii(path, "level", new, 0.995)
     assert np.allclose(low / high, f[fleet.band(0.3)]), (low, high)
@@ -318,7 +306,7 @@ def test_one_vehicle_far_off_widens_its_own_envelope_not_the_fleets():
     tracks = [Track(400) for _ in range(4)]
     for i in range(3000):
         for k, track in enumerate(tracks):
-            track.append(_still_row(i * 0.1))
+            track.append(_row(i * 0.1))
             centres = np.zeros((2, 3))
             centres[:, :2] = rng.normal(0.0, 4.0 if k == 0 else 1.0, size=(2, 2))  # truth: the origin
             env.radii(PredictedPath(hs, centres, np.full(2, 1.0)), "level", track, 0.3)
@@ -338,10 +326,7 @@ def test_only_unbiased_positions_let_the_online_factor_narrow_the_radius(unbiase
     hs = np.array([1.0, 3.0])
     hits = []
     for i in range(6000):
-        row = np.full(len(COLUMNS), np.nan)
-        row[0], row[-1] = i * 0.1, 0.0
-        row[1:4] = 0.0
-        track.append(row)
+        track.append(_row(i * 0.1))
         centres = np.zeros((2, 3))
         centres[:, :2] = rng.normal(0.0, 1.0, size=(2, 2))  # truth is the origin
         r = env.radii(PredictedPath(hs, centres, np.full(2, 3.0)), "level", track)
@@ -399,9 +384,7 @@ def test_a_hovering_vehicle_is_allowed_to_leave_at_the_speed_and_acceleration_it
     env = Envelope("none", 0.95)
     track = Track(600)
     for k in range(i + 1):
-        row = np.full(len(COLUMNS), np.nan)
-        row[0], row[1], row[2:4], row[-1] = t[k], e[k], 0.0, 0.0
-        track.append(row)
+        track.append(_row(t[k], (e[k], 0.0, 0.0)))
     path = PredictedPath(hs, np.tile([e[i], 0.0, 0.0], (len(hs), 1)), np.full(len(hs), 0.5))
     r = env.radii(path, "level", track)
     assert np.all(r >= reach - 1e-9) and np.all(r >= gone - 0.5)
