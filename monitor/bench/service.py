@@ -34,10 +34,15 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import config
+from ..errors import ServiceError
 from ..latency import LatencyHistogram
+from ..pipeline import warm_up
 from . import write_rows
 
 DEFAULT_SIZES = (1, 10, 50, 100, 200)
+#: How long (s) a worker may take from its start to answering on Zenoh (its warm-up included).
+START_TIMEOUT_S = 60.0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -178,8 +183,8 @@ def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
             counts[vid] += 1
 
     sessions, subs = [], []
-    deadline = time.time() + 30
-    for zp in zports:
+    deadline = time.time() + START_TIMEOUT_S
+    for proc, zp in zip(procs, zports):
         while True:
             try:
                 zc = zenoh.Config()
@@ -188,9 +193,13 @@ def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
                 zc.insert_json5("scouting/multicast/enabled", "false")
                 s = zenoh.open(zc)
                 break
-            except Exception:
-                if time.time() > deadline:
-                    raise
+            except zenoh.ZError:
+                if proc.poll() is not None or time.time() > deadline:
+                    for p in procs:
+                        p.kill()
+                    why = (proc.stderr.read().strip().splitlines() or ["no output"])[-1] \
+                        if proc.poll() is not None else f"no Zenoh answer in {START_TIMEOUT_S:.0f} s"
+                    raise ServiceError(f"bench service: worker on tcp/127.0.0.1:{zp} did not start: {why}")
                 time.sleep(0.3)
         sessions.append(s)
         subs.append(s.declare_subscriber("uavmon/vehicle/*/prediction", on_prediction))
@@ -252,6 +261,9 @@ def _one_size(n: int, args: argparse.Namespace, tmp: Path) -> dict:
 def run(args: argparse.Namespace) -> int:
     rows = []
     args.cpus = sorted(os.sched_getaffinity(0))  # before ``--pin`` narrows this process's
+    # Compile (first run after an install) or load the numeric core here, once, so that the
+    # workers load it from the cache instead of compiling it side by side while timed.
+    print(f"numeric core ready in {warm_up(config.load(None)):.1f} s", flush=True)
     with tempfile.TemporaryDirectory(prefix="uavmon-bench-") as tmp:
         for n in args.vehicles:
             row = _one_size(n, args, Path(tmp))
