@@ -201,6 +201,14 @@ def telemetry_row(flight_id: int, s: TelemetrySample) -> tuple:
         s.time_boot_s, s.received_t_s)))
 
 
+def update_rows(s: TelemetrySample, e: StateEstimate, p: Prediction | None,
+                horizons: Sequence[float] | None) -> tuple:
+    """One pipeline update's rows without their flight id (``HistoryStore.add_update_rows``):
+    the telemetry row, the state row and the prediction rows, each missing its first column."""
+    return (telemetry_row(None, s)[1:], (e.vehicle_id, _f(e.t_s), e.state, _f(e.confidence)),
+            [] if p is None else [row[1:] for row in prediction_rows(None, p, horizons)])
+
+
 #: (prediction horizons, stored horizons) → indices of the prediction's horizons to store.
 _STORED_INDEX: dict[tuple, tuple[int, ...]] = {}
 
@@ -375,10 +383,15 @@ class HistoryStore:
                    p: Prediction | None, horizons: Sequence[float] | None = None) -> None:
         """``add_telemetry``, ``add_state`` and (unless None) ``add_prediction`` of one
         pipeline update at once (one queued call of the service's writer, not three)."""
-        self._telemetry.append(telemetry_row(flight_id, s))
-        self._states.append((flight_id, e.vehicle_id, _f(e.t_s), e.state, _f(e.confidence)))
-        if p is not None:
-            self._predictions.extend(prediction_rows(flight_id, p, horizons))
+        self.add_update_rows(flight_id, *update_rows(s, e, p, horizons))
+
+    def add_update_rows(self, flight_id: int, telemetry: tuple, state: tuple,
+                        predictions: Sequence[tuple]) -> None:
+        """``add_update`` of rows ``update_rows`` made (the service's writer makes them in
+        the service: a few plain tuples cross the pipe instead of three messages)."""
+        self._telemetry.append((flight_id, *telemetry))
+        self._states.append((flight_id, *state))
+        self._predictions.extend((flight_id, *row) for row in predictions)
         self._maybe_flush()
 
     def add_alert(self, a: Alert, flight_id: int | None = None) -> None:
@@ -703,8 +716,8 @@ class StoreWriter:
                    prediction: Prediction | None, horizons: Sequence[float] | None = None) -> None:
         """``HistoryStore.add_update`` as one queued call; when refused it counts as the
         two or three calls (telemetry, state, prediction) it stands for."""
-        self._put("add_update", (flight_id, sample, state, prediction, horizons), None,
-                  weight=2 if prediction is None else 3)
+        self._put("add_update_rows", (flight_id, *update_rows(sample, state, prediction, horizons)),
+                  None, weight=2 if prediction is None else 3)
 
     def open_flight(self, vehicle_id: int, source: str, started_t: float,
                     **kwargs: Any) -> concurrent.futures.Future:

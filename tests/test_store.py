@@ -336,6 +336,32 @@ def test_calls_may_name_a_flight_by_the_future_of_its_id(db_path):
     conn.close()
 
 
+def test_the_writer_stores_an_update_as_the_store_itself_does(tmp_path):
+    """The service's writer sends an update's rows, not its messages: the rows must be the
+    ones ``HistoryStore.add_update`` makes (NaN as NULL, no prediction, stored horizons)."""
+    updates = [(sample(T0 + i, roll_rad=NAN if i == 1 else 0.1), StateEstimate(1, T0 + i, "turn", 0.7),
+                None if i == 2 else prediction(T0 + i)) for i in range(4)]
+    direct = HistoryStore(str(tmp_path / "direct.db"))
+    fid = direct.open_flight(1, "live", T0)
+    for s, e, p in updates:
+        direct.add_update(fid, s, e, p, (1.0, 3.0))
+    direct.close()
+    writer = StoreWriter(str(tmp_path / "writer.db"), batch_size=10, flush_interval_s=0.05)
+    writer.start()
+    future = writer.open_flight(1, "live", T0)
+    for s, e, p in updates:
+        writer.add_update(future, s, e, p, (1.0, 3.0))
+    writer.stop()
+    tables = {}
+    for name in ("direct", "writer"):
+        conn = sqlite3.connect(tmp_path / f"{name}.db")
+        tables[name] = [conn.execute(f"SELECT * FROM {t} ORDER BY rowid").fetchall()
+                        for t in ("telemetry", "states", "predictions")]
+        conn.close()
+    assert tables["writer"] == tables["direct"]
+    assert [len(rows) for rows in tables["direct"]] == [4, 4, 6]
+
+
 def test_a_locked_database_is_counted_and_writing_resumes(db_path):
     HistoryStore(db_path).close()
     writer = StoreWriter(db_path, batch_size=10, flush_interval_s=0.05, busy_timeout_s=0.1)
