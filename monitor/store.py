@@ -193,7 +193,12 @@ def _fs(values) -> list:
 
 
 def telemetry_row(flight_id: int, s: TelemetrySample) -> tuple:
-    return (flight_id, s.vehicle_id, *_fs((
+    return (flight_id, *_telemetry_values(s))
+
+
+def _telemetry_values(s: TelemetrySample) -> tuple:
+    """A telemetry row without its first column, the flight id (likewise the other ``_values``)."""
+    return (s.vehicle_id, *_fs((
         s.t_s, s.lat_deg, s.lon_deg, s.alt_m, s.vn_m_s, s.ve_m_s, s.vd_m_s,
         s.roll_rad, s.pitch_rad, s.yaw_rad, s.press_hpa,
         s.gyro_x_rad_s, s.gyro_y_rad_s, s.gyro_z_rad_s,
@@ -201,12 +206,16 @@ def telemetry_row(flight_id: int, s: TelemetrySample) -> tuple:
         s.time_boot_s, s.received_t_s)))
 
 
+def _state_values(e: StateEstimate) -> tuple:
+    return (e.vehicle_id, _f(e.t_s), e.state, _f(e.confidence))
+
+
 def update_rows(s: TelemetrySample, e: StateEstimate, p: Prediction | None,
                 horizons: Sequence[float] | None) -> tuple:
     """One pipeline update's rows without their flight id (``HistoryStore.add_update_rows``):
     the telemetry row, the state row and the prediction rows, each missing its first column."""
-    return (telemetry_row(None, s)[1:], (e.vehicle_id, _f(e.t_s), e.state, _f(e.confidence)),
-            [] if p is None else [row[1:] for row in prediction_rows(None, p, horizons)])
+    return (_telemetry_values(s), _state_values(e),
+            [] if p is None else _prediction_values(p, horizons))
 
 
 #: (prediction horizons, stored horizons) → indices of the prediction's horizons to store.
@@ -228,6 +237,10 @@ def _stored_indices(horizons_s: Sequence[float], horizons: Sequence[float] | Non
 def prediction_rows(flight_id: int, p: Prediction,
                     horizons: Sequence[float] | None) -> list[tuple]:
     """One row per horizon of ``p`` that matches one of ``horizons`` (all when None)."""
+    return [(flight_id, *row) for row in _prediction_values(p, horizons)]
+
+
+def _prediction_values(p: Prediction, horizons: Sequence[float] | None) -> list[tuple]:
     rows = []
     try:
         idx = _stored_indices(p.horizons_s, horizons)
@@ -236,7 +249,7 @@ def prediction_rows(flight_id: int, p: Prediction,
                     if horizons is None or any(abs(h - k) <= HORIZON_MATCH_S for k in horizons))
     t, probability, n_radii = _f(p.t_s), _f(p.probability), len(p.radii_m)
     for i in idx:
-        rows.append((flight_id, p.vehicle_id, t, p.model, p.state, _f(p.horizons_s[i]),
+        rows.append((p.vehicle_id, t, p.model, p.state, _f(p.horizons_s[i]),
                      _f(p.lat_deg[i]), _f(p.lon_deg[i]), _f(p.alt_m[i]),
                      _f(p.radii_m[i]) if i < n_radii else None, probability))
     return rows
@@ -369,7 +382,7 @@ class HistoryStore:
         self._maybe_flush()
 
     def add_state(self, flight_id: int, e: StateEstimate) -> None:
-        self._states.append((flight_id, e.vehicle_id, _f(e.t_s), e.state, _f(e.confidence)))
+        self._states.append((flight_id, *_state_values(e)))
         self._maybe_flush()
 
     def add_prediction(self, flight_id: int, p: Prediction,
