@@ -803,7 +803,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--db", help="history database of a replayed flight: scored against --truth, "
                                 "or without it against the log's own later positions")
     p.add_argument("--truth", help="the replayed simulator .tlog: its .truth.csv sidecar, or an ArduPilot "
-                                   "SITL tlog's own SIMSTATE positions")
+                                   "SITL log's own truth (a tlog's SIMSTATE, a DataFlash log's SIM)")
     p.add_argument("--out", default="prediction_eval", help="folder for the JSON table and PNGs")
     p.add_argument("--no-plots", action="store_true")
 

@@ -747,10 +747,29 @@ def test_a_tlog_vehicle_with_local_positions_only(tmp_path):
     assert other.lat_deg == pytest.approx(position_north(2.0 + 4.9)[0], abs=1e-7)
 
 
+def _sitl_dataflash(path, with_sim: bool) -> str:
+    """A SITL DataFlash log flying north: POS at 10 Hz, GPS at 5 Hz, SIM (the truth, 2 m
+    below the EKF's altitude) beside each POS, system id 7."""
+    lines = [DF_FORMATS, "FMT, 133, 31, POS, QLLf, TimeUS,Lat,Lng,Alt\n",
+             "FMT, 134, 45, SIM, QccCfLLffff, TimeUS,Roll,Pitch,Yaw,Alt,Lat,Lng,Q1,Q2,Q3,Q4\n",
+             "FMT, 135, 31, PARM, QNf, TimeUS,Name,Value\n", "PARM, 1000, SYSID_THISMAV, 7\n"]
+    for i in range(50):
+        t_us = 10_000_000 + i * 100_000
+        lat = position_north(i * 0.1)[0]
+        if i % 2 == 0:
+            lines.append(_gps_line(t_us - 1000, 3, lat))
+        lines.append(f"POS, {t_us}, {lat:.7f}, {LON0:.7f}, {ALT0:.2f}\n")
+        if with_sim:
+            lines.append(f"SIM, {t_us}, 0, 0, 0, {ALT0 - 2.0:.2f}, {lat:.7f}, {LON0:.7f}, 1, 0, 0, 0\n")
+    path.write_text("".join(lines))
+    return str(path)
+
+
 def test_sitl_truth_from_simstate_on_the_replay_time_base(tmp_path):
     """An ArduPilot SITL tlog carries its truth in SIMSTATE, sent right after ATTITUDE and
     recorded late when the link stalls, like every message: on the ATTITUDE's time it lands
-    on the time the replay gives the positions."""
+    on the time the replay gives the positions. A SITL DataFlash log carries it in SIM, on
+    the autopilot's own clock, which the replay places on UTC as it does the positions."""
     from monitor.errors import InputError
     from monitor.sim import read_truth
 
@@ -776,6 +795,15 @@ def test_sitl_truth_from_simstate_on_the_replay_time_base(tmp_path):
     assert np.allclose(truth.alt_m, ALT0) and truth.system_id == 1
     with pytest.raises(InputError, match="no SIMSTATE"):
         read_truth(Tlog(tmp_path / "plain.tlog").write())
+    (df_truth,) = read_truth(_sitl_dataflash(tmp_path / "sitl.log", with_sim=True))
+    df_samples = list(DataFlashSource().read(str(tmp_path / "sitl.log"), {}))
+    t = np.array([s.t_s for s in df_samples])
+    lat = np.array([s.lat_deg for s in df_samples])
+    gap_m = np.abs(np.interp(t, df_truth.t_unix_s, df_truth.lat_deg) - lat) * M_PER_DEG_LAT
+    assert len(df_truth) == 50 and gap_m.max() < 0.05, gap_m.max()
+    assert np.allclose(df_truth.alt_m, ALT0 - 2.0) and df_truth.system_id == 7
+    with pytest.raises(InputError, match="no SIM rows"):
+        read_truth(_sitl_dataflash(tmp_path / "plain.log", with_sim=False))
     from monitor.evaluate_states import evaluate_database
 
     (tmp_path / "any.db").write_bytes(b"")

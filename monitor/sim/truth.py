@@ -3,8 +3,9 @@
 In: a vehicle's true path (``KinTrack``), the GLOBAL_POSITION_INT stream that was
 scheduled, and the home frame. Out: a ``TruthTrack`` (one row per scheduled
 GLOBAL_POSITION_INT, whether the link delivered it or not), and its CSV form
-(``write_truth_csv`` / ``read_truth``). ``simstate_truth`` reads the truth of another
-simulator: the SIMSTATE an ArduPilot SITL tlog carries.
+(``write_truth_csv`` / ``read_truth``). ``simstate_truth`` and ``sim_log_truth`` read the
+truth of another simulator: what an ArduPilot SITL tlog (SIMSTATE) or DataFlash log (SIM)
+carries.
 
 ``state`` is the commanded segment's flight state; ``seg_index`` counts segments from 0,
 ``seg_t_s`` is the time since the segment began and ``seg_turned_deg`` the course turned
@@ -125,12 +126,17 @@ def write_track_csv(path: str, truths: list[TruthTrack], noise_m: float = 0.002,
 
 
 def read_truth(path: str) -> list[TruthTrack]:
-    """Read a truth sidecar back (give the ``.truth.csv`` or the ``.tlog`` path); a tlog
-    without one is read for ArduPilot SITL's own truth (``simstate_truth``)."""
+    """Read a truth sidecar back (give the ``.truth.csv`` or the log's path); a log without
+    one is read for ArduPilot SITL's own truth (``simstate_truth`` from a tlog,
+    ``sim_log_truth`` from a DataFlash log)."""
     p = truth_path(path)
     if not os.path.exists(p):
         if path != p and os.path.isfile(path):
-            return simstate_truth(path)
+            from ..sources.dataflash import DataFlashSource
+
+            with open(path, "rb") as f:
+                head = f.read(64)
+            return sim_log_truth(path) if DataFlashSource.sniff(head) else simstate_truth(path)
         raise InputError(f"no truth file {p}")
     with open(p, newline="") as f:
         reader = csv.reader(f)
@@ -209,13 +215,32 @@ def simstate_truth(path: str) -> list[TruthTrack]:
         t, lat, lon = t[keep], lat[keep], lon[keep]
         gp_t = align(gp[:, 0], gp[:, 1])[0]
         by_time = np.argsort(gp_t, kind="stable")
-        alt = np.interp(t, gp_t[by_time], gp[by_time, 2])
-        frame = LocalFrame(float(lat[0]), float(lon[0]), float(alt[0]))
-        e, n, u = frame.to_enu(lat, lon, alt)
-        ve, vn, vu = (np.gradient(a, t) for a in (e, n, u))
-        k = len(t)
-        out.append(TruthTrack(sid, "", t, lat, lon, alt, e, n, u, ve, vn, vu, np.array([""] * k),
-                              np.zeros(k, np.int64), np.zeros(k), np.zeros(k), np.ones(k, np.int8)))
+        out.append(_path_truth(sid, t, lat, lon, np.interp(t, gp_t[by_time], gp[by_time, 2])))
     if not out:
         raise InputError(f"{path}: no truth sidecar ({truth_path(path)}) and no SIMSTATE after an ATTITUDE")
     return out
+
+
+def sim_log_truth(path: str) -> list[TruthTrack]:
+    """The truth an ArduPilot SITL DataFlash log carries: its ``SIM`` rows, stamped by the
+    autopilot's own clock (``TimeUS``) and placed on UTC as the log's positions are
+    (``DataFlashSource.sim_truth``). The flight state is not known (``""``)."""
+    from ..sources.dataflash import DataFlashSource
+
+    sid, t, lat, lon, alt = DataFlashSource().sim_truth(path)
+    order = np.argsort(t, kind="stable")
+    t, lat, lon, alt = t[order], lat[order], lon[order], alt[order]
+    keep = np.concatenate([[True], np.diff(t) > 0]) if len(t) else np.zeros(0, bool)
+    if keep.sum() < 2:
+        raise InputError(f"{path}: no truth sidecar ({truth_path(path)}) and no SIM rows")
+    return [_path_truth(sid, t[keep], lat[keep], lon[keep], alt[keep])]
+
+
+def _path_truth(sid: int, t, lat, lon, alt) -> TruthTrack:
+    """A truth of positions only: velocities by differences, no flight state."""
+    frame = LocalFrame(float(lat[0]), float(lon[0]), float(alt[0]))
+    e, n, u = frame.to_enu(lat, lon, alt)
+    ve, vn, vu = (np.gradient(a, t) for a in (e, n, u))
+    k = len(t)
+    return TruthTrack(sid, "", t, lat, lon, alt, e, n, u, ve, vn, vu, np.array([""] * k),
+                      np.zeros(k, np.int64), np.zeros(k), np.zeros(k), np.ones(k, np.int8))

@@ -57,6 +57,7 @@ REQUIRED = {
     "ATT": ("TimeUS", "Roll", "Pitch", "Yaw"), "BARO": ("TimeUS", "Press"),
     "IMU": ("TimeUS", "GyrX", "GyrY", "GyrZ", "AccX", "AccY", "AccZ"),
     "XKF1": ("TimeUS", "VN", "VE", "VD"), "NKF1": ("TimeUS", "VN", "VE", "VD"), "PARM": (),
+    "SIM": ("TimeUS", "Lat", "Lng", "Alt"),
 }
 
 
@@ -148,7 +149,20 @@ class DataFlashSource:
 
     # ---- reading
 
-    def _rows(self, path: str, report: dict[str, int]):
+    def sim_truth(self, path: str) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """What an ArduPilot SITL log says the simulator really flew: its ``SIM`` rows
+        (Lat, Lng, Alt AMSL), on the time base ``read`` gives the positions. (vehicle id,
+        UNIX time, latitude, longitude, altitude); empty arrays in a log without them."""
+        rows, vehicle_id, _ = self._rows(os.fspath(path), {}, ("GPS", "SIM", "PARM"))
+        gps_rows = [r for r in rows["GPS"] if _instance0(r)]
+        gps_t = np.array([r["TimeUS"] * 1e-6 for r in gps_rows])
+        status = np.array([r.get("Status", 3) for r in gps_rows], dtype=float)
+        offset = self._utc_offset(gps_rows, gps_t, status, {})
+        sim = np.array([(r["TimeUS"] * 1e-6 + offset, r["Lat"], r["Lng"], r["Alt"])
+                        for r in rows["SIM"]]).reshape(-1, 4)
+        return vehicle_id, sim[:, 0], sim[:, 1], sim[:, 2], sim[:, 3]
+
+    def _rows(self, path: str, report: dict[str, int], wanted: tuple[str, ...] = WANTED):
         from pymavlink import DFReader
 
         try:
@@ -159,7 +173,7 @@ class DataFlashSource:
         text = not head.startswith(BINARY_MAGIC)
         if not self.sniff(head):
             raise LogFormatError(f"{path}: not a DataFlash log")
-        rows: dict[str, list[dict]] = {name: [] for name in WANTED}
+        rows: dict[str, list[dict]] = {name: [] for name in wanted}
         chatter = io.StringIO()
         try:
             with quiet_output(chatter):
