@@ -691,6 +691,10 @@ def format_db(result: dict[str, Any]) -> str:
 SELF_MAX_GAP_S = 2.0
 #: Without a reported velocity, constant velocity uses the positions' displacement over this.
 SELF_CV_BACK_S = 0.5
+#: The ``moving`` rows: predictions made while the log's positions covered at least this
+#: (m/s, horizontally) over the newest second (the envelope's hover speed). A real log spends
+#: much of its time on the ground, where every model is right and the ratio reads 1.
+SELF_MOVING_MIN_SPEED_M_S = 1.0
 
 
 def evaluate_db_self(db: str) -> dict[str, Any]:
@@ -698,7 +702,9 @@ def evaluate_db_self(db: str) -> dict[str, Any]:
     position the log itself reports at ``t + horizon`` (interpolated between samples at
     most ``SELF_MAX_GAP_S`` apart), beside constant velocity from the reported velocity at
     ``t`` (the cleaned telemetry row of the same update), or where none is reported (motion
-    capture, some autopilots) from the displacement over the last ``SELF_CV_BACK_S``."""
+    capture, some autopilots) from the displacement over the last ``SELF_CV_BACK_S``.
+    Each horizon's row holds the same figures for the predictions made while the vehicle
+    moved (``moving``, ``SELF_MOVING_MIN_SPEED_M_S``)."""
     from .geo import LocalFrame
     from .store import HistoryStore
 
@@ -735,35 +741,48 @@ def evaluate_db_self(db: str) -> dict[str, Any]:
             cv = start + v * p["horizon_s"][:, None]
             cv_dist = np.linalg.norm(cv - true, axis=1)
             cv_ok = ok & same & (reported | from_positions)
+            second = np.clip(np.searchsorted(t, t[k] - 1.0), 0, len(t) - 1)
+            moved = np.hypot(te[k] - te[second], tn[k] - tn[second])
+            moving = (t[k] - t[second] > 0) & (moved >= SELF_MOVING_MIN_SPEED_M_S * (t[k] - t[second]))
             out["flights"].append({"flight_id": fl["id"], "vehicle_id": fl["vehicle_id"],
                                    "source": fl.get("source"), "scored": int(ok.sum())})
             for m in np.unique(p["model"]):
                 sel = p["model"] == m
                 acc = per_model.setdefault(str(m), {"h": [], "d": [], "r": [], "cv": [], "ok": [], "cv_ok": [],
-                                                    "cv_pos": []})
+                                                    "cv_pos": [], "moving": []})
                 for key, arr in (("h", p["horizon_s"]), ("d", dist), ("r", p["radius_m"]), ("cv", cv_dist),
-                                 ("ok", ok), ("cv_ok", cv_ok), ("cv_pos", cv_ok & ~reported)):
+                                 ("ok", ok), ("cv_ok", cv_ok), ("cv_pos", cv_ok & ~reported),
+                                 ("moving", moving)):
                     acc[key].append(arr[sel])
     for m, acc in per_model.items():
-        h, d, r, cvd, ok, cv_ok, cv_pos = (np.concatenate(acc[k])
-                                           for k in ("h", "d", "r", "cv", "ok", "cv_ok", "cv_pos"))
+        h, d, r, cvd, ok, cv_ok, cv_pos, moving = (
+            np.concatenate(acc[k]) for k in ("h", "d", "r", "cv", "ok", "cv_ok", "cv_pos", "moving"))
         rows = {}
         for hv in np.unique(h):
             sel = (h == hv) & ok
-            both = sel & cv_ok
             if not sel.any():
                 continue
-            row = {"n": int(sel.sum()), "median_m": float(np.median(d[sel])),
-                   "mean_m": float(np.mean(d[sel])), "coverage": float(np.mean(d[sel] <= r[sel])),
-                   "n_cv": int(both.sum()), "n_cv_from_positions": int((sel & cv_pos).sum())}
-            if both.any():
-                row["cv_median_m"] = float(np.median(cvd[both]))
-                row["median_vs_cv"] = float(np.median(d[both]) / max(np.median(cvd[both]), 1e-9))
+            row = _self_row(sel, d, r, cvd, cv_ok)
+            row["n_cv_from_positions"] = int((sel & cv_pos).sum())
+            row["moving"] = _self_row(sel & moving, d, r, cvd, cv_ok)
             rows[f"{hv:g}"] = row
         out["models"][m] = rows
     if not out["models"]:
         raise InputError(f"{db}: no prediction whose horizon the log covers")
     return out
+
+
+def _self_row(sel, d, r, cvd, cv_ok) -> dict[str, Any]:
+    """The self-scored figures of the predictions ``sel`` (n 0: the count alone)."""
+    both = sel & cv_ok
+    row: dict[str, Any] = {"n": int(sel.sum()), "n_cv": int(both.sum())}
+    if sel.any():
+        row.update(median_m=float(np.median(d[sel])), mean_m=float(np.mean(d[sel])),
+                   coverage=float(np.mean(d[sel] <= r[sel])))
+    if both.any():
+        row["cv_median_m"] = float(np.median(cvd[both]))
+        row["median_vs_cv"] = float(np.median(d[both]) / max(np.median(cvd[both]), 1e-9))
+    return row
 
 
 def format_db_self(result: dict[str, Any]) -> str:
@@ -775,11 +794,16 @@ def format_db_self(result: dict[str, Any]) -> str:
         lines.append(f"  {'horizon':>8}{'n':>7}{'median m':>10}{'CV median':>11}{'ratio':>7}{'coverage':>10}"
                      f"{'CV from pos.':>14}")
         for h, row in rows.items():
-            lines.append(f"  {h:>8}{row['n']:>7}{row['median_m']:10.2f}"
-                         f"{row.get('cv_median_m', float('nan')):11.2f}"
-                         f"{row.get('median_vs_cv', float('nan')):7.2f}{row['coverage']:10.3f}"
-                         f"{row['n_cv_from_positions']:>14}")
+            lines.append(_self_line(h, row) + f"{row['n_cv_from_positions']:>14}")
+        lines.append(f"  moving (at least {SELF_MOVING_MIN_SPEED_M_S:g} m/s over the newest second):")
+        lines += [_self_line(h, row["moving"]) for h, row in rows.items()]
     return "\n".join(lines)
+
+
+def _self_line(h: str, row: dict[str, Any]) -> str:
+    nan = float("nan")
+    return (f"  {h:>8}{row['n']:>7}{row.get('median_m', nan):10.2f}{row.get('cv_median_m', nan):11.2f}"
+            f"{row.get('median_vs_cv', nan):7.2f}{row.get('coverage', nan):10.3f}")
 
 
 # ------------------------------------------------------------------------------- CLI
