@@ -209,13 +209,11 @@ def simstate_truth(path: str) -> list[TruthTrack]:
             continue
         ss, att, gp = np.array(sim[sid]), np.array(attitudes[sid]), np.array(positions[sid])
         t = align(att[:, 0], att[:, 1])[0][ss[:, 0].astype(int)]
-        order = np.argsort(t, kind="stable")
-        t, lat, lon = t[order], ss[order, 1], ss[order, 2]
-        keep = np.concatenate([[True], np.diff(t) > 0])
-        t, lat, lon = t[keep], lat[keep], lon[keep]
         gp_t = align(gp[:, 0], gp[:, 1])[0]
         by_time = np.argsort(gp_t, kind="stable")
-        out.append(_path_truth(sid, t, lat, lon, np.interp(t, gp_t[by_time], gp[by_time, 2])))
+        track = _path_truth(sid, t, ss[:, 1], ss[:, 2], np.interp(t, gp_t[by_time], gp[by_time, 2]))
+        if track is not None:
+            out.append(track)
     if not out:
         raise InputError(f"{path}: no truth sidecar ({truth_path(path)}) and no SIMSTATE after an ATTITUDE")
     return out
@@ -227,17 +225,21 @@ def sim_log_truth(path: str) -> list[TruthTrack]:
     (``DataFlashSource.sim_truth``). The flight state is not known (``""``)."""
     from ..sources.dataflash import DataFlashSource
 
-    sid, t, lat, lon, alt = DataFlashSource().sim_truth(path)
+    track = _path_truth(*DataFlashSource().sim_truth(path))
+    if track is None:
+        raise InputError(f"{path}: no truth sidecar ({truth_path(path)}) and no SIM rows")
+    return [track]
+
+
+def _path_truth(sid: int, t, lat, lon, alt) -> TruthTrack | None:
+    """A truth of positions only, in time order with the first of each time kept:
+    velocities by differences, no flight state. None for fewer than two times."""
     order = np.argsort(t, kind="stable")
     t, lat, lon, alt = t[order], lat[order], lon[order], alt[order]
     keep = np.concatenate([[True], np.diff(t) > 0]) if len(t) else np.zeros(0, bool)
     if keep.sum() < 2:
-        raise InputError(f"{path}: no truth sidecar ({truth_path(path)}) and no SIM rows")
-    return [_path_truth(sid, t[keep], lat[keep], lon[keep], alt[keep])]
-
-
-def _path_truth(sid: int, t, lat, lon, alt) -> TruthTrack:
-    """A truth of positions only: velocities by differences, no flight state."""
+        return None
+    t, lat, lon, alt = t[keep], lat[keep], lon[keep], alt[keep]
     frame = LocalFrame(float(lat[0]), float(lon[0]), float(alt[0]))
     e, n, u = frame.to_enu(lat, lon, alt)
     ve, vn, vu = (np.gradient(a, t) for a in (e, n, u))

@@ -154,10 +154,7 @@ class DataFlashSource:
         (Lat, Lng, Alt AMSL), on the time base ``read`` gives the positions. (vehicle id,
         UNIX time, latitude, longitude, altitude); empty arrays in a log without them."""
         rows, vehicle_id, _ = self._rows(os.fspath(path), {}, ("GPS", "SIM", "PARM"))
-        gps_rows = [r for r in rows["GPS"] if _instance0(r)]
-        gps_t = np.array([r["TimeUS"] * 1e-6 for r in gps_rows])
-        status = np.array([r.get("Status", 3) for r in gps_rows], dtype=float)
-        offset = self._utc_offset(gps_rows, gps_t, status, {})
+        offset = self._gps_clock([r for r in rows["GPS"] if _instance0(r)], {})[2]
         sim = np.array([(r["TimeUS"] * 1e-6 + offset, r["Lat"], r["Lng"], r["Alt"])
                         for r in rows["SIM"]]).reshape(-1, 4)
         return vehicle_id, sim[:, 0], sim[:, 1], sim[:, 2], sim[:, 3]
@@ -236,9 +233,7 @@ class DataFlashSource:
         if not gps_rows and not pos_rows:
             count(report, "no_position_topic")
             return []
-        gps_t = np.array([r["TimeUS"] * 1e-6 for r in gps_rows])
-        gps_status = np.array([r.get("Status", 3) for r in gps_rows], dtype=float)
-        offset = self._utc_offset(gps_rows, gps_t, gps_status, report)
+        gps_t, gps_status, offset = self._gps_clock(gps_rows, report)
 
         if pos_rows:
             src_rows = pos_rows
@@ -267,6 +262,13 @@ class DataFlashSource:
         messages = build_messages(t, positions, self._extras(rows), MAX_AGE_S)
         placed = [(tt + offset, name, fields) for tt, name, fields in messages]
         return tidy(fuse(vehicle_id, placed, report), report)
+
+    @classmethod
+    def _gps_clock(cls, gps_rows: list[dict], report: dict[str, int]):
+        """The GPS rows' boot times (s), fix status, and the log's UTC − boot-time offset."""
+        gps_t = np.array([r["TimeUS"] * 1e-6 for r in gps_rows])
+        status = np.array([r.get("Status", 3) for r in gps_rows], dtype=float)
+        return gps_t, status, cls._utc_offset(gps_rows, gps_t, status, report)
 
     @staticmethod
     def _utc_offset(gps_rows: list[dict], gps_t: np.ndarray, status: np.ndarray,
